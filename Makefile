@@ -1,0 +1,35 @@
+# Quickstart targets. Each one creates .venv on first use, so it works on a fresh machine.
+#   make demo   set up, then train + evaluate the demo pipeline on the built-in synthetic data
+#   make test   set up, then run ruff and the whole test suite
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.vg3s-installed
+# the CPU build of torch 2.13.0 lies on disk here; any other spec would pull a multi-GB CUDA build
+TORCH_SPEC ?= torch==2.13.0
+DEMO_ARGS ?= +vfm=vggt +adapter=hgfa
+
+.PHONY: setup demo test lint bench clean
+
+$(STAMP): pyproject.toml plugins/vg3s-example/pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q "$(TORCH_SPEC)"
+	$(PY) -m pip install -q -e ".[dev]" -e plugins/vg3s-example
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: setup
+	$(PY) -m vg3s $(DEMO_ARGS)
+
+lint: setup
+	$(PY) -m ruff check src tests plugins benchmarks
+
+test: lint
+	$(PY) -m pytest -q tests plugins/vg3s-example/tests
+
+bench: setup
+	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) outputs multirun .pytest_cache .ruff_cache

@@ -1,0 +1,34 @@
+"""Config dataclasses named by this package's entry points.
+
+This module must stay light (no torch import): vg3s imports it to list and compose
+plugins; the model module named by ``_target_`` is imported only when the plugin is built.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+
+@dataclass
+class ExampleViTConfig:
+    """A small plain ViT returning every block's patch tokens."""
+
+    _target_: str = "vg3s_example.model.ExampleViT"
+    dim: int = 192
+    depth: int = 6
+    heads: int = 3
+    patch_size: int = 16
+    frozen: bool = True
+    compute_dtype: str = "bfloat16"
+    # what `scale=demo` substitutes for the defaults above
+    scales: ClassVar[dict[str, dict[str, Any]]] = {"demo": {"dim": 48, "depth": 4}}
+
+
+@dataclass
+class ExamplePyramidConfig:
+    """Averages consecutive layer groups and resamples them into a pyramid."""
+
+    _target_: str = "vg3s_example.model.ExamplePyramid"
+    levels: int = 4
+

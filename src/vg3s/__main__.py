@@ -1,0 +1,89 @@
+"""Command line: ``python -m vg3s`` (also installed as ``vg3s``).
+
+Subcommands (handled before Hydra sees the arguments)::
+
+    python -m vg3s plugins                 # table of installed VFM / adapter plugins
+    python -m vg3s data generate|show ...  # synthetic data tools (see `python -m vg3s data -h`)
+    python -m vg3s report SWEEP_DIR        # paper-style tables from a multirun directory
+
+Everything else is the Hydra app::
+
+    python -m vg3s +vfm=vggt +adapter=hgfa [key=value ...]
+    python -m vg3s --multirun +experiment=table4
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+
+from vg3s.registry import PluginError, check_all
+
+
+def plugins_table() -> str:
+    """The ``python -m vg3s plugins`` table (loads each plugin's light config class)."""
+    rows = [("group", "name", "distribution", "version", "target", "status")]
+    for info, status, target in check_all():
+        rows.append((info.group, info.name, info.dist, info.version, target, status))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def _plugins(argv: list[str]) -> int:
+    print(plugins_table())
+    print("\nRun one pipeline with: python -m vg3s +vfm=NAME +adapter=NAME")
+    return 0
+
+
+def _data(argv: list[str]) -> int:
+    from vg3s.data.cli import main as data_main
+
+    return data_main(argv)
+
+
+def _report(argv: list[str]) -> int:
+    from vg3s.report.cli import main as report_main
+
+    return report_main(argv)
+
+
+SUBCOMMANDS: dict[str, Callable[[list[str]], int]] = {"plugins": _plugins, "data": _data, "report": _report}
+
+
+def _hydra_app() -> int:
+    import hydra
+
+    from vg3s.registry.hydra import check_selection, conf_dir, register_configs
+
+    register_configs()
+    try:
+        check_selection(sys.argv[1:])
+    except PluginError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+    @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="config")
+    def _task(cfg) -> float | None:
+        from vg3s.engine.app import run
+
+        return run(cfg)
+
+    _task()
+    return 0
+
+
+def main() -> None:
+    argv = sys.argv[1:]
+    if argv and argv[0] in SUBCOMMANDS:
+        try:
+            sys.exit(SUBCOMMANDS[argv[0]](argv[1:]))
+        except PluginError as e:
+            print(f"error: {e}", file=sys.stderr)
+            sys.exit(2)
+    sys.exit(_hydra_app())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Training, evaluation and prediction: the Hydra task behind ``python -m vg3s``."""

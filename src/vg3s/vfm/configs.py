@@ -1,0 +1,103 @@
+"""Config dataclasses of the built-in VFM plugins (torch-free; named by entry points).
+
+Defaults are the paper's settings (official model sizes); ``scales["demo"]`` holds the
+CPU-sized settings that ``scale=demo`` substitutes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+_DEMO: dict[str, dict[str, Any]] = {"demo": {"variant": "tiny"}}
+
+
+@dataclass
+class VFMConfigBase:
+    """Fields every built-in VFM shares.
+
+    Attributes:
+        weights: path of an official checkpoint (``.pt``, ``.pth`` or ``.safetensors``); ``None`` keeps the
+            random initialisation and logs a loud warning.
+        frozen: keep the VFM frozen (eval mode, no gradients, not in the optimizer). ``False`` fine-tunes it.
+        compute_dtype: ``bfloat16`` (default; autocast, fast on AMX CPUs and GPUs) or ``float32``.
+    """
+
+    weights: str | None = None
+    frozen: bool = True
+    compute_dtype: str = "bfloat16"
+
+
+@dataclass
+class VGGTConfig(VFMConfigBase):
+    """VGGT aggregator (DINOv2 ViT-L/14-reg4 patch embed + 24 frame/global AA blocks)."""
+
+    _target_: str = "vg3s.vfm.vggt.build_vggt"
+    variant: str = "vggt-1b"
+    scales: ClassVar[dict[str, dict[str, Any]]] = _DEMO
+
+
+@dataclass
+class DGGTConfig(VFMConfigBase):
+    """DGGT: VGGT's architecture with DGGT's checkpoint layout."""
+
+    _target_: str = "vg3s.vfm.dggt.build_dggt"
+    variant: str = "dggt"
+    scales: ClassVar[dict[str, dict[str, Any]]] = _DEMO
+
+
+@dataclass
+class DVGTConfig(VFMConfigBase):
+    """DVGT-1 aggregator (DINOv3 ViT-L/16 + intra-view / cross-view / cross-frame blocks)."""
+
+    _target_: str = "vg3s.vfm.dvgt.build_dvgt"
+    variant: str = "dvgt-1"
+    scales: ClassVar[dict[str, dict[str, Any]]] = _DEMO
+
+
+@dataclass
+class DINOv2Config(VFMConfigBase):
+    """DINOv2 ViT with registers; one token layer per block."""
+
+    _target_: str = "vg3s.vfm.dinov2.build_dinov2"
+    variant: str = "vitl14_reg"
+    scales: ClassVar[dict[str, dict[str, Any]]] = _DEMO
+
+
+@dataclass
+class DINOv3Config(VFMConfigBase):
+    """DINOv3 ViT (RoPE, storage tokens, masked K bias); one token layer per block."""
+
+    _target_: str = "vg3s.vfm.dinov3.build_dinov3"
+    variant: str = "vitl16"
+    scales: ClassVar[dict[str, dict[str, Any]]] = _DEMO
+
+
+@dataclass
+class ResNetConfig(VFMConfigBase):
+    """Trainable ResNet backbone of the GaussianFormer-2 baseline row (four stage outputs C2..C5).
+
+    Variants: ``resnet18/34/50/101/152`` (torchvision layouts; ``weights`` takes a torchvision ImageNet
+    checkpoint) and ``tiny`` (CPU demo). Defaults follow GaussianFormer-2's ``img_backbone``.
+
+    Attributes:
+        frozen_stages: ``-1`` none, ``0`` the stem, ``k`` the stem and ``layer1..k`` (reference: 1).
+        norm_eval: BatchNorm layers stay in eval mode while training (reference: True).
+        norm_requires_grad: BatchNorm affine parameters are trained (reference: False).
+        grad_checkpoint: recompute each residual block in backward to save memory (reference ``with_cp``).
+
+    The demo preset starts from a random initialisation, so it trains every stage and BatchNorm
+    (frozen random features would be useless) and skips the recomputation.
+    """
+
+    _target_: str = "vg3s.vfm.resnet.build_resnet"
+    variant: str = "resnet101"
+    frozen: bool = False
+    compute_dtype: str = "float32"
+    frozen_stages: int = 1
+    norm_eval: bool = True
+    norm_requires_grad: bool = False
+    grad_checkpoint: bool = True
+    scales: ClassVar[dict[str, dict[str, Any]]] = {
+        "demo": {"variant": "tiny", "frozen_stages": -1, "norm_eval": False, "norm_requires_grad": True,
+                 "grad_checkpoint": False}}
