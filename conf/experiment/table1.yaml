@@ -1,0 +1,13 @@
+# @package _global_
+# Table 1: the main result with per-class IoU (DVGT + HGFA).
+#   python -m vg3s --multirun +experiment=table1 [scale=paper]
+defaults:
+  - /vfm: dvgt
+  - /adapter: hgfa
+report:
+  table: table1
+  row: dvgt
+hydra:
+  callbacks:
+    report:
+      _target_: vg3s.report.callback.ReportCallback

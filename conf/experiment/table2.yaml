@@ -1,0 +1,15 @@
+# @package _global_
+# Table 2: generalization across VFMs (the ResNet-101 + FPN baseline, then each VFM with HGFA).
+#   python -m vg3s --multirun +experiment=table2 [scale=paper]
+defaults:
+  - /pipeline: vggt_hgfa
+report:
+  table: table2
+  row: ${hydra:runtime.choices.vfm}
+hydra:
+  sweeper:
+    params:
+      pipeline: gaussianformer2,dinov2_hgfa,vggt_hgfa,dggt_hgfa,dinov3_hgfa,dvgt_hgfa
+  callbacks:
+    report:
+      _target_: vg3s.report.callback.ReportCallback

@@ -1,0 +1,186 @@
+"""Lay a sweep's results out like the paper's tables: ``table.md``, ``table.csv`` and a PNG chart.
+
+Rows follow the paper's order; several jobs on one row (seeds) are averaged and their spread is
+shown as ``mean ± std``. Rows the paper has but the sweep lacks are marked ``missing``; jobs that
+failed are marked ``failed`` with their error. The paper's numbers stand in adjacent columns.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from vg3s.fileio import atomic_write_bytes
+from vg3s.interfaces import CLASS_NAMES
+
+from .collect import JobResult
+from .paper import PaperTable, get_table
+
+__all__ = ["TableRow", "build_rows", "render_markdown", "render_csv", "write_report"]
+
+DEMO_NOTE = ("Demo-scale numbers (synthetic data, tiny models, minutes of CPU training) are not comparable "
+             "with the paper's nuScenes numbers; they only show the pipeline runs and how variants rank here.")
+
+
+@dataclass
+class TableRow:
+    key: str
+    label: str
+    status: str  # ok | failed | missing | partial
+    n: int = 0
+    iou: list[float] = field(default_factory=list)
+    miou: list[float] = field(default_factory=list)
+    per_class: list[list[float]] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+    paper_iou: float | None = None
+    paper_miou: float | None = None
+    paper_per_class: tuple[float, ...] | None = None
+
+
+def _pct(x: float) -> float:
+    """Metrics are stored as fractions in [0, 1]; tables show percentages like the paper."""
+    return 100.0 * x
+
+
+def _per_class(metrics: dict) -> list[float] | None:
+    pc = metrics.get("per_class_iou")
+    if isinstance(pc, dict):
+        return [pc.get(c, math.nan) for c in CLASS_NAMES]
+    if isinstance(pc, list) and len(pc) == len(CLASS_NAMES):
+        return list(pc)
+    return None
+
+
+def build_rows(results: list[JobResult], table: PaperTable) -> list[TableRow]:
+    """One :class:`TableRow` per paper row (paper order), then rows the paper does not have."""
+    rows = {r.key: TableRow(r.key, r.label, "missing", paper_iou=r.iou, paper_miou=r.miou,
+                            paper_per_class=r.per_class) for r in table.rows}
+    for job in results:
+        if job.table not in (None, table.name):
+            continue
+        key = job.row or f"job {job.num}"
+        row = rows.setdefault(key, TableRow(key, key, "missing"))
+        if job.status == "ok" and "sc_iou" in job.metrics:
+            row.iou.append(_pct(job.metrics["sc_iou"]))
+            row.miou.append(_pct(job.metrics["ssc_miou"]))
+            pc = _per_class(job.metrics)
+            if pc is not None:
+                row.per_class.append([_pct(v) for v in pc])
+            row.n += 1
+        else:
+            row.errors.append(f"job {job.num}: {job.status}" + (f" ({job.error})" if job.error else ""))
+    for row in rows.values():
+        if row.n and row.errors:
+            row.status = "partial"
+        elif row.n:
+            row.status = "ok"
+        elif row.errors:
+            row.status = "failed" if any("failed" in e for e in row.errors) else "missing"
+    return list(rows.values())
+
+
+def _fmt(values: list[float]) -> str:
+    if not values:
+        return "–"
+    mean = sum(values) / len(values)
+    if len(values) == 1:
+        return f"{mean:.2f}"
+    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
+    return f"{mean:.2f} ± {std:.2f}"
+
+
+def _mean(values: list[float]) -> str:
+    return f"{sum(values) / len(values):.4f}" if values else ""
+
+
+def _paper(x: float | None) -> str:
+    return "–" if x is None else f"{x:.2f}"
+
+
+def render_markdown(rows: list[TableRow], table: PaperTable, scale: str | None = None) -> str:
+    lines = [f"# {table.title}", ""]
+    if scale != "paper":
+        lines += [f"> {DEMO_NOTE}", ""]
+    head = ["Method", "status", "n", "SC IoU", "SSC mIoU", "paper IoU", "paper mIoU"]
+    if table.per_class:
+        head += list(CLASS_NAMES)
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r.label, r.status, str(r.n), _fmt(r.iou), _fmt(r.miou), _paper(r.paper_iou), _paper(r.paper_miou)]
+        if table.per_class:
+            cells += [_fmt([pc[i] for pc in r.per_class]) for i in range(len(CLASS_NAMES))]
+        lines.append("| " + " | ".join(cells) + " |")
+        if table.per_class and r.paper_per_class:
+            paper = [f"{r.label} (paper)", "", "", _paper(r.paper_iou), _paper(r.paper_miou), "", ""]
+            lines.append("| " + " | ".join(paper + [f"{v:.2f}" for v in r.paper_per_class]) + " |")
+    errors = [f"- {r.label}: {e}" for r in rows for e in r.errors]
+    if errors:
+        lines += ["", "Problems:", *errors]
+    return "\n".join(lines) + "\n"
+
+
+def render_csv(rows: list[TableRow], table: PaperTable) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    head = ["key", "method", "status", "n", "sc_iou_mean", "ssc_miou_mean", "paper_sc_iou", "paper_ssc_miou"]
+    if table.per_class:
+        head += [f"iou_{c}" for c in CLASS_NAMES]
+    w.writerow(head)
+    for r in rows:
+        out = [r.key, r.label, r.status, r.n, _mean(r.iou), _mean(r.miou), r.paper_iou or "", r.paper_miou or ""]
+        if table.per_class:
+            out += [_mean([pc[i] for pc in r.per_class]) for i in range(len(CLASS_NAMES))]
+        w.writerow(out)
+    return buf.getvalue()
+
+
+def _chart(rows: list[TableRow], table: PaperTable, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = [r.label for r in rows]
+    x = range(len(rows))
+    fig, axes = plt.subplots(1, 2, figsize=(max(6, 1.4 * len(rows) + 2), 3.6), constrained_layout=True)
+    for ax, metric, paper, title in ((axes[0], "iou", "paper_iou", "SC IoU (%)"),
+                                     (axes[1], "miou", "paper_miou", "SSC mIoU (%)")):
+        vals = [sum(getattr(r, metric)) / len(getattr(r, metric)) if getattr(r, metric) else 0.0 for r in rows]
+        ax.bar([i - 0.2 for i in x], vals, 0.4, label="this run", color="#3b7dd8")
+        ax.bar([i + 0.2 for i in x], [getattr(r, paper) or 0.0 for r in rows], 0.4, label="paper", color="#bbbbbb")
+        for i, r in enumerate(rows):
+            if r.status in ("missing", "failed"):
+                ax.text(i - 0.2, 0.5, r.status, rotation=90, ha="center", va="bottom", fontsize=7, color="#b00")
+        ax.set_xticks(list(x), labels, rotation=30, ha="right", fontsize=8)
+        ax.set_title(title)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(table.title, fontsize=9)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def write_report(sweep_dir: str | Path, results: list[JobResult], table_name: str | None = None,
+                 scale: str | None = None) -> dict[str, Path]:
+    """Write ``table.md``, ``table.csv`` and ``table.png`` into ``sweep_dir``; returns their paths."""
+    sweep_dir = Path(sweep_dir)
+    names = {r.table for r in results if r.table}
+    if table_name is None:
+        if len(names) != 1:
+            raise ValueError(f"cannot tell which paper table {sweep_dir} belongs to (found {sorted(names) or 'none'}); "
+                             "pass --table NAME")
+        table_name = names.pop()
+    table = get_table(table_name)
+    if scale is None:
+        scales = {r.metrics.get("scale") for r in results if r.metrics.get("scale")}
+        scale = scales.pop() if len(scales) == 1 else None
+    rows = build_rows(results, table)
+    paths = {"md": sweep_dir / "table.md", "csv": sweep_dir / "table.csv", "png": sweep_dir / "table.png"}
+    atomic_write_bytes(paths["md"], render_markdown(rows, table, scale).encode())
+    atomic_write_bytes(paths["csv"], render_csv(rows, table).encode())
+    _chart(rows, table, paths["png"])
+    return paths
