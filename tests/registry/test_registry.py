@@ -5,7 +5,6 @@ from __future__ import annotations
 import subprocess
 import sys
 import textwrap
-import tomllib
 from importlib.metadata import EntryPoint, EntryPoints
 from pathlib import Path
 
@@ -46,6 +45,7 @@ def fake_site(tmp_path, monkeypatch):
 
 
 def test_builtin_entry_points_match_pyproject():
+    tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
     declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]
     for group in reg.GROUPS:
         installed = {p.name: p.value for p in reg.list_plugins(group) if p.builtin}

@@ -1,8 +1,9 @@
 """The example plugin passes vg3s's conformance kit and is found through its entry points."""
 
+from vg3s_example.model import ExamplePyramid, ExampleViT
+
 from vg3s.registry import get_plugin
 from vg3s.testing import check_adapter, check_vfm, plugin_config, small_spec
-from vg3s_example.model import ExamplePyramid, ExampleViT
 
 
 def test_vfm_contract():
