@@ -5,6 +5,7 @@ Subcommands (handled before Hydra sees the arguments)::
     python -m vg3s plugins                 # table of installed VFM / adapter plugins
     python -m vg3s data generate|show ...  # synthetic data tools (see `python -m vg3s data -h`)
     python -m vg3s report SWEEP_DIR        # paper-style tables from a multirun directory
+    python -m vg3s pretrain ...            # pretrain a small VFM on synthetic data (demo weights)
 
 Everything else is the Hydra app::
 
@@ -49,7 +50,14 @@ def _report(argv: list[str]) -> int:
     return report_main(argv)
 
 
-SUBCOMMANDS: dict[str, Callable[[list[str]], int]] = {"plugins": _plugins, "data": _data, "report": _report}
+def _pretrain(argv: list[str]) -> int:
+    from vg3s.vfm.pretrain.cli import main as pretrain_main
+
+    return pretrain_main(argv)
+
+
+SUBCOMMANDS: dict[str, Callable[[list[str]], int]] = {
+    "plugins": _plugins, "data": _data, "report": _report, "pretrain": _pretrain}
 
 
 def _hydra_app() -> int:
