@@ -15,8 +15,8 @@ Everything else is the Hydra app::
 
 from __future__ import annotations
 
+import importlib
 import sys
-from collections.abc import Callable
 
 from vg3s.registry import PluginError, check_all
 
@@ -38,26 +38,14 @@ def _plugins(argv: list[str]) -> int:
     return 0
 
 
-def _data(argv: list[str]) -> int:
-    from vg3s.data.cli import main as data_main
-
-    return data_main(argv)
+#: subcommands implemented elsewhere: name -> module with ``main(argv) -> int`` (imported on use)
+SUBCOMMAND_MODULES = {"data": "vg3s.data.cli", "report": "vg3s.report.cli", "pretrain": "vg3s.vfm.pretrain.cli"}
 
 
-def _report(argv: list[str]) -> int:
-    from vg3s.report.cli import main as report_main
-
-    return report_main(argv)
-
-
-def _pretrain(argv: list[str]) -> int:
-    from vg3s.vfm.pretrain.cli import main as pretrain_main
-
-    return pretrain_main(argv)
-
-
-SUBCOMMANDS: dict[str, Callable[[list[str]], int]] = {
-    "plugins": _plugins, "data": _data, "report": _report, "pretrain": _pretrain}
+def _subcommand(name: str, argv: list[str]) -> int:
+    if name == "plugins":
+        return _plugins(argv)
+    return importlib.import_module(SUBCOMMAND_MODULES[name]).main(argv)
 
 
 def _hydra_app() -> int:
@@ -84,9 +72,9 @@ def _hydra_app() -> int:
 
 def main() -> None:
     argv = sys.argv[1:]
-    if argv and argv[0] in SUBCOMMANDS:
+    if argv and (argv[0] == "plugins" or argv[0] in SUBCOMMAND_MODULES):
         try:
-            sys.exit(SUBCOMMANDS[argv[0]](argv[1:]))
+            sys.exit(_subcommand(argv[0], argv[1:]))
         except PluginError as e:
             print(f"error: {e}", file=sys.stderr)
             sys.exit(2)

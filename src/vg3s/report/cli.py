@@ -16,7 +16,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--table", choices=sorted(TABLES), help="paper table (default: read from the jobs)")
     parser.add_argument("--scale", choices=["demo", "paper"], help="scale of the runs (default: read from the jobs)")
     args = parser.parse_args(argv)
-    results = collect(args.sweep_dir)
+    try:
+        results = collect(args.sweep_dir)
+    except FileNotFoundError as e:
+        parser.error(str(e))
     if not results:
         parser.error(f"{args.sweep_dir} contains no Hydra job directories (<num>/.hydra)")
     try:
