@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
+import torch
 from hydra.utils import instantiate
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
-from vg3s.interfaces import VFM, Adapter, ContractError, VFMSpec
+from vg3s.interfaces import VFM, Adapter, ContractError, FeaturePyramid, VFMSpec, VFMTokens, VoxelGrid
 
-__all__ = ["build_vfm", "build_adapter"]
+__all__ = ["build_vfm", "build_adapter", "build_grid", "resolve_image_size", "pyramid_levels", "build_model",
+           "build_datasets", "config_diff", "MODEL_KEYS"]
+
+#: config nodes that determine the checkpoint's tensors (compared when a checkpoint does not fit)
+MODEL_KEYS = ("vfm", "adapter", "decoder", "model", "data.grid", "data.image_size")
 
 
 def _instantiate(node: DictConfig | dict, **kwargs: Any) -> Any:
@@ -27,8 +33,100 @@ def build_vfm(cfg: DictConfig | dict) -> VFM:
 
 def build_adapter(cfg: DictConfig | dict, spec: VFMSpec, out_dim: int) -> Adapter:
     """Instantiate the adapter plugin described by ``cfg`` for a VFM with ``spec``."""
-    adapter = _instantiate(cfg, spec=spec, out_dim=out_dim)
+    # partial first: instantiate() would turn the VFMSpec kwarg into an OmegaConf node (it cannot hold tuples)
+    adapter = _instantiate(cfg, _partial_=True)(spec=spec, out_dim=out_dim)
     if not isinstance(adapter, Adapter):
         raise ContractError(f"adapter builder {cfg['_target_']} returned {type(adapter).__name__}, "
                             "not a vg3s.interfaces.Adapter")
     return adapter
+
+
+def build_grid(cfg: DictConfig) -> VoxelGrid:
+    """The label grid of ``cfg.data.grid``."""
+    g = cfg.data.grid
+    return VoxelGrid(tuple(float(v) for v in g.pc_range), float(g.voxel_size))
+
+
+def resolve_image_size(cfg: DictConfig, vfm: VFM) -> tuple[int, int]:
+    """``data.image_size`` when set, else the VFM's preferred size for the dataset's native image size."""
+    if cfg.data.get("image_size") is not None:
+        h, w = (int(v) for v in cfg.data.image_size)
+        return vfm.check_image_size((h, w))
+    from vg3s.data.config import to_data_config
+
+    return tuple(vfm.preferred_image_size(to_data_config(cfg.data).native_size))  # type: ignore[return-value]
+
+
+@torch.no_grad()
+def pyramid_levels(adapter: Adapter, spec: VFMSpec) -> int:
+    """How many levels ``adapter`` returns, from one forward on zero tokens of ``spec`` (one camera)."""
+    layers = [torch.zeros(1, 1, h * w, d) for (h, w), d in zip(spec.grids, spec.token_dims)]
+    was = adapter.training
+    adapter.eval()
+    try:
+        pyr: FeaturePyramid = adapter(VFMTokens(layers, list(spec.grids), list(spec.strides), spec.image_size))
+    finally:
+        adapter.train(was)
+    return len(pyr.levels)
+
+
+def build_model(cfg: DictConfig):
+    """VFM, adapter, decoder and grid of ``cfg`` as an :class:`vg3s.engine.model.OccupancyModel` (on the CPU).
+
+    The decoder samples as many pyramid levels as the adapter returns (HGFA gives one per group, so
+    ``adapter.groups`` changes it), and its width is ``model.dim``.
+
+    Returns:
+        ``(model, image_size)``.
+    """
+    from vg3s.engine.model import OccupancyModel
+    from vg3s.occupancy.config import DecoderConfig
+    from vg3s.occupancy.decoder import GaussianDecoder
+
+    vfm = build_vfm(cfg.vfm)
+    image_size = resolve_image_size(cfg, vfm)
+    spec = vfm.spec(image_size)
+    dim = int(cfg.model.dim)
+    adapter = build_adapter(cfg.adapter, spec, dim)
+    grid = build_grid(cfg)
+    fields = OmegaConf.to_container(cfg.decoder, resolve=True)
+    fields.pop("_target_", None)
+    fields["dim"] = dim
+    fields["num_levels"] = pyramid_levels(adapter, spec)
+    decoder = GaussianDecoder(DecoderConfig(**fields), grid)
+    return OccupancyModel(vfm, adapter, decoder, grid, float(cfg.model.splat.scale_multiplier)), image_size
+
+
+def build_datasets(cfg: DictConfig, image_size: tuple[int, int], num_frames: int) -> tuple[Any, Any, float]:
+    """``(train_ds, val_ds, seconds)``; synthetic data is generated on first use (timed here)."""
+    from vg3s.data import build_datasets as _build
+
+    t0 = time.perf_counter()
+    train_ds, val_ds = _build(cfg.data, image_size, num_frames, int(cfg.seed))
+    return train_ds, val_ds, time.perf_counter() - t0
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(d, dict):
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: d}
+
+
+def config_diff(saved_yaml: str | None, cfg: DictConfig) -> list[str]:
+    """``key: saved -> now`` for every model-defining key (:data:`MODEL_KEYS`) that differs."""
+    if not saved_yaml:
+        return []
+    saved = OmegaConf.create(saved_yaml)
+    out = []
+    for key in MODEL_KEYS:
+        a = OmegaConf.select(saved, key, default=None)
+        b = OmegaConf.select(cfg, key, default=None)
+        fa = _flatten(OmegaConf.to_container(a, resolve=True) if OmegaConf.is_config(a) else a, key + ".")
+        fb = _flatten(OmegaConf.to_container(b, resolve=True) if OmegaConf.is_config(b) else b, key + ".")
+        for k in sorted(set(fa) | set(fb)):
+            if fa.get(k, "<unset>") != fb.get(k, "<unset>"):
+                out.append(f"{k}: {fa.get(k, '<unset>')} -> {fb.get(k, '<unset>')}")
+    return out

@@ -107,6 +107,7 @@ def check_vfm(factory: Callable[[], VFM], image_size: tuple[int, int] | None = N
         _assert(any(p.grad is not None for p in vfm.parameters()), f"trainable {name}: no parameter got a gradient")
         vfm.zero_grad(set_to_none=True)
         vfm.eval()
+        tokens = vfm(images)  # train mode may have moved BatchNorm statistics: new reference
 
     twin = factory()
     twin.load_state_dict(vfm.state_dict(), strict=True)

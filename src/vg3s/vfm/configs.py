@@ -30,7 +30,11 @@ class VFMConfigBase:
 
 @dataclass
 class VGGTConfig(VFMConfigBase):
-    """VGGT aggregator (DINOv2 ViT-L/14-reg4 patch embed + 24 frame/global AA blocks)."""
+    """VGGT aggregator (DINOv2 ViT-L/14-reg4 patch embed + 24 frame/global AA blocks).
+
+    Variants: ``vggt-1b`` (official), ``tiny`` / ``small`` (CPU sizes). ``weights``: VGGT-1B
+    ``model.pt`` / ``model.safetensors``.
+    """
 
     _target_: str = "vg3s.vfm.vggt.build_vggt"
     variant: str = "vggt-1b"
@@ -39,7 +43,10 @@ class VGGTConfig(VFMConfigBase):
 
 @dataclass
 class DGGTConfig(VFMConfigBase):
-    """DGGT: VGGT's architecture with DGGT's checkpoint layout."""
+    """DGGT: VGGT's architecture with DGGT's checkpoint layout.
+
+    Variants: ``dggt`` (official), ``tiny`` / ``small``. ``weights``: ``model_latest_waymo.pt``.
+    """
 
     _target_: str = "vg3s.vfm.dggt.build_dggt"
     variant: str = "dggt"
@@ -48,7 +55,10 @@ class DGGTConfig(VFMConfigBase):
 
 @dataclass
 class DVGTConfig(VFMConfigBase):
-    """DVGT-1 aggregator (DINOv3 ViT-L/16 + intra-view / cross-view / cross-frame blocks)."""
+    """DVGT-1 aggregator (DINOv3 ViT-L/16 + intra-view / cross-view / cross-frame blocks).
+
+    Variants: ``dvgt-1`` (official), ``tiny`` / ``small``. ``weights``: ``dvgt1.pt``.
+    """
 
     _target_: str = "vg3s.vfm.dvgt.build_dvgt"
     variant: str = "dvgt-1"
@@ -57,7 +67,11 @@ class DVGTConfig(VFMConfigBase):
 
 @dataclass
 class DINOv2Config(VFMConfigBase):
-    """DINOv2 ViT with registers; one token layer per block."""
+    """DINOv2 ViT with registers; one token layer per block.
+
+    Variants: ``vits14``, ``vitb14``, ``vitl14``, ``vitg14``, each also ``..._reg`` (4 registers),
+    and ``tiny`` / ``small``. ``weights``: ``dinov2_<arch>14[_reg4]_pretrain.pth``.
+    """
 
     _target_: str = "vg3s.vfm.dinov2.build_dinov2"
     variant: str = "vitl14_reg"
@@ -66,7 +80,11 @@ class DINOv2Config(VFMConfigBase):
 
 @dataclass
 class DINOv3Config(VFMConfigBase):
-    """DINOv3 ViT (RoPE, storage tokens, masked K bias); one token layer per block."""
+    """DINOv3 ViT (RoPE, storage tokens, masked K bias); one token layer per block.
+
+    Variants: ``vits16``, ``vits16plus``, ``vitb16``, ``vitl16``, ``vitl16plus``, ``vith16plus``,
+    ``vit7b16`` and ``tiny`` / ``small``. ``weights``: ``dinov3_<arch>_pretrain_lvd1689m-<hash>.pth``.
+    """
 
     _target_: str = "vg3s.vfm.dinov3.build_dinov3"
     variant: str = "vitl16"

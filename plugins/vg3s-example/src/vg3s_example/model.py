@@ -50,6 +50,8 @@ class ExamplePyramid(Adapter):
 
     def __init__(self, spec: VFMSpec, out_dim: int, levels: int = 4) -> None:
         super().__init__(spec, out_dim)
+        if len(set(spec.token_dims)) > 1 or len(set(spec.grids)) > 1:
+            raise ContractError("ExamplePyramid needs a ViT-style VFM (one token width and grid for every layer)")
         if spec.num_layers % levels:
             raise ContractError(f"adapter.levels={levels} must divide the VFM's {spec.num_layers} layers")
         self.levels = levels
