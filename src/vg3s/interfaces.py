@@ -144,9 +144,15 @@ class MultiViewBatch:
         b, t, s = self.images.shape[:3]
         _check(tuple(self.lidar2img.shape) == (b, t, s, 4, 4),
                f"MultiViewBatch.lidar2img must be [{b}, {t}, {s}, 4, 4], got {tuple(self.lidar2img.shape)}")
+        _check(self.images.is_floating_point(),
+               f"MultiViewBatch.images must be float in [0, 1], got {self.images.dtype}")
         if self.occupancy is not None:
             _check(self.occupancy.dim() == 4 and self.occupancy.shape[0] == b,
                    f"MultiViewBatch.occupancy must be [{b}, X, Y, Z], got {tuple(self.occupancy.shape)}")
+            _check(not self.occupancy.is_floating_point(),
+                   f"MultiViewBatch.occupancy must hold integer labels, got {self.occupancy.dtype}")
+        _check(not self.meta or len(self.meta) == b,
+               f"MultiViewBatch.meta has {len(self.meta)} entries for {b} samples")
 
     @property
     def batch_size(self) -> int:
@@ -234,8 +240,8 @@ class VFM(nn.Module):
     ``torch.no_grad()`` so no autograd graph is built. ``frozen=False`` makes every
     parameter trainable (full fine-tuning; costly).
 
-    ``compute_dtype`` (``"bfloat16"`` or ``"float32"``) selects autocast for the frozen
-    forward; the returned tokens are always float32 so adapters see one dtype.
+    ``compute_dtype`` (``"bfloat16"`` or ``"float32"``) selects bf16 autocast for the forward
+    (frozen or not); the returned tokens are always float32 so adapters see one dtype.
     """
 
     num_layers: int
@@ -326,9 +332,12 @@ class FeaturePyramid:
     strides: list[float]
 
     def __post_init__(self) -> None:
+        _check(len(self.levels) > 0, "FeaturePyramid needs at least one level")
         _check(len(self.levels) == len(self.strides), "FeaturePyramid.levels and strides differ in length")
         for k, x in enumerate(self.levels):
-            _check(x.dim() == 5, f"FeaturePyramid.levels[{k}] must be [B, S, D, h, w], got {tuple(x.shape)}")
+            _check(x.dim() == 5 and x.shape[:3] == self.levels[0].shape[:3],
+                   f"FeaturePyramid.levels[{k}] must be [B, S, D, h, w] with the B, S, D of level 0, "
+                   f"got {tuple(x.shape)} (level 0: {tuple(self.levels[0].shape)})")
 
     @property
     def dim(self) -> int:
@@ -380,6 +389,7 @@ class GaussianSet:
     semantics: Tensor
 
     def __post_init__(self) -> None:
+        _check(self.means.dim() == 3, f"GaussianSet.means must be [B, J, 3], got {list(self.means.shape)}")
         b, j = self.means.shape[:2]
         for name, shape in (("means", (b, j, 3)), ("scales", (b, j, 3)), ("rotations", (b, j, 4)),
                             ("opacities", (b, j))):
