@@ -36,3 +36,9 @@ def test_unknown_plugin_on_the_command_line():
     out = _run("+vfm=dinov22", "+adapter=hgfa")
     assert out.returncode == 2
     assert "no vfm plugin named 'dinov22'" in out.stderr and "Did you mean" in out.stderr
+
+
+def test_wrong_override_type_on_the_command_line_names_the_key():
+    out = _run("+vfm=vggt", "+adapter=hgfa", "adapter.groups=four")
+    assert out.returncode != 0
+    assert "full_key: adapter.groups" in out.stderr and "could not be converted to Integer" in out.stderr

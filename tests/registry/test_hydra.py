@@ -34,7 +34,7 @@ def test_every_plugin_pair_composes(vfm, adapter):
 def test_paper_scale_restores_plugin_defaults():
     cfg = compose(["+vfm=vggt", "+adapter=hgfa", "scale=paper"])
     assert cfg.vfm.variant == "vggt-1b"
-    assert list(cfg.adapter.hidden_dims) == [768, 512, 384, 256]
+    assert list(cfg.adapter.hidden_dims_schedule) == [768, 512, 384, 256]
     assert cfg.scale.name == "paper" and cfg.data.grid.voxel_size == 0.5
 
 
@@ -44,14 +44,21 @@ def test_command_line_beats_scale_preset():
     assert compose(["+vfm=vggt", "+adapter=hgfa"]).vfm.variant == "tiny"
 
 
-def test_wrong_override_type_names_the_full_key():
-    with pytest.raises(Exception, match=r"full_key: adapter\.groups"):
-        compose(["+vfm=vggt", "+adapter=hgfa", "adapter.groups=abc"])
+def _chain(e: BaseException) -> str:
+    """The messages of an exception and its causes (Hydra wraps OmegaConf's error)."""
+    out = []
+    while e is not None:
+        out.append(str(e))
+        e = e.__cause__ or e.__context__
+    return "\n".join(out)
 
 
-def test_unknown_override_key_names_the_full_key():
-    with pytest.raises(Exception, match=r"full_key: vfm\.varaint"):
-        compose(["+vfm=vggt", "+adapter=hgfa", "vfm.varaint=tiny"])
+@pytest.mark.parametrize("override, key", [("adapter.groups=abc", "adapter.groups"),
+                                           ("vfm.varaint=tiny", "vfm.varaint")])
+def test_bad_override_names_the_full_key(override, key):
+    with pytest.raises(Exception) as e:
+        compose(["+vfm=vggt", "+adapter=hgfa", override])
+    assert f"full_key: {key}" in _chain(e.value)
 
 
 def test_unknown_plugin_name_suggests():
