@@ -1,0 +1,170 @@
+"""``python -m vg3s data generate|show|infos`` (also ``python -m vg3s.data.cli ...``).
+
+* ``generate``: write a synthetic dataset (images, info files, SurroundOcc labels) with a progress bar.
+* ``show``: render one sample's six camera images and a bird's-eye label map into a PNG.
+* ``infos``: build the info files of a raw nuScenes root (needs ``pip install vg3s[nuscenes]``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .config import DataError, GridConfig, SyntheticConfig
+
+__all__ = ["main", "render_sample_figure"]
+
+# display layout: front row left-to-right, back row as seen from behind the car
+_LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="vg3s data", description="vg3s data tools")
+    sub = p.add_subparsers(dest="command", required=True)
+    g = sub.add_parser("generate", help="generate a synthetic surround-view dataset")
+    d = SyntheticConfig()
+    g.add_argument("--out", required=True, help="output directory (the dataset root)")
+    g.add_argument("--num-train", type=int, default=d.num_train)
+    g.add_argument("--num-val", type=int, default=d.num_val)
+    g.add_argument("--frames-per-scene", type=int, default=d.frames_per_scene)
+    g.add_argument("--seed", type=int, default=d.seed)
+    g.add_argument("--pc-range", type=float, nargs=6, default=GridConfig().pc_range, metavar="M")
+    g.add_argument("--voxel-size", type=float, default=1.0, help="metres (1.0 = demo grid, 0.5 = paper grid)")
+    g.add_argument("--native-size", type=int, nargs=2, default=d.native_size, metavar=("H", "W"))
+    s = sub.add_parser("show", help="render a sample's cameras and bird's-eye labels to a PNG")
+    s.add_argument("--root", required=True, help="dataset root (e.g. the --out of generate)")
+    s.add_argument("--split", choices=("train", "val"), default="val")
+    s.add_argument("--index", type=int, default=0)
+    s.add_argument("--info", default=None, help="info file (default: the split's standard name)")
+    s.add_argument("--occ-dir", default="surroundocc/samples")
+    s.add_argument("--pc-range", type=float, nargs=6, default=None, metavar="M")
+    s.add_argument("--voxel-size", type=float, default=None, help="default: read from the dataset manifest, else 0.5")
+    s.add_argument("-o", "--output", required=True, help="PNG to write")
+    n = sub.add_parser("infos", help="build info files from a raw nuScenes root (nuscenes-devkit)")
+    n.add_argument("--root", required=True)
+    n.add_argument("--version", default="v1.0-trainval")
+    n.add_argument("--out", default=None, help="directory for the info files (default: the root)")
+    return p
+
+
+def _grid_from_manifest(root: Path, pc_range, voxel_size):
+    import json
+
+    from vg3s.interfaces import VoxelGrid
+
+    man = root / "manifest.json"
+    if (pc_range is None or voxel_size is None) and man.is_file():
+        split = json.loads(man.read_text())["splits"][0]
+        pc_range = pc_range or split["pc_range"]
+        voxel_size = voxel_size or split["voxel_size"]
+    return VoxelGrid(tuple(pc_range or GridConfig().pc_range), float(voxel_size or GridConfig().voxel_size))
+
+
+def bev_labels(occupancy: np.ndarray) -> np.ndarray:
+    """``[X, Y]`` label of the highest non-empty voxel of each column (17 where the column is empty)."""
+    occ = np.asarray(occupancy)
+    filled = occ != 17
+    top = occ.shape[2] - 1 - np.argmax(filled[:, :, ::-1], axis=2)
+    lab = np.take_along_axis(occ, top[..., None], axis=2)[..., 0]
+    return np.where(filled.any(axis=2), lab, 17)
+
+
+def render_sample_figure(sample: dict, pc_range: tuple[float, ...], path: str | Path, dpi: int = 100) -> None:
+    """Write ``sample`` (a dataset item) as a PNG: six cameras + bird's-eye label map with a legend."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
+
+    from .classes import CLASSES, label_palette
+    from .fileio import atomic_path
+    from .geometry import CAMERA_NAMES
+
+    if sample.get("occupancy") is None:
+        raise DataError(f"sample {sample['meta']['token']} has no occupancy labels to draw")
+    images = sample["images"][-1].numpy().transpose(0, 2, 3, 1)  # current frame [S, H, W, 3]
+    h, w = images.shape[1:3]
+    width = 12.0
+    cam_h = width / 3 * h / w  # inches per camera row
+    bev_h = 0.45 * width
+    fig = Figure(figsize=(width, 2 * cam_h + bev_h + 0.5), dpi=dpi)
+    FigureCanvasAgg(fig)
+    total = 2 * cam_h + bev_h + 0.5
+    for r, row in enumerate(_LAYOUT):
+        for c, name in enumerate(row):
+            ax = fig.add_axes((c / 3, 1 - (r + 1) * cam_h / total, 1 / 3 - 0.003, cam_h / total - 0.004))
+            ax.imshow(images[CAMERA_NAMES.index(name)], interpolation="nearest", aspect="auto")
+            ax.text(4, 4, name, color="w", fontsize=8, va="top", ha="left",
+                    bbox={"facecolor": "k", "alpha": 0.5, "pad": 1, "linewidth": 0})
+            ax.axis("off")
+    palette = label_palette()
+    bev_w = bev_h / width
+    ax = fig.add_axes((0.06, 0.04, bev_w, (bev_h - 0.3) / total))
+    bev = bev_labels(sample["occupancy"].numpy())
+    # LiDAR x points right, y forward: show forward up
+    ax.imshow(palette[bev.T[::-1]], extent=(pc_range[0], pc_range[3], pc_range[1], pc_range[4]),
+              interpolation="nearest")
+    ax.plot([0], [0], marker="^", color="k", markersize=6)
+    ax.set_title(f"bird's-eye labels (top voxel per column), sample {sample['meta']['token']}", fontsize=8)
+    ax.set_xlabel("x (m, right)", fontsize=7)
+    ax.set_ylabel("y (m, forward)", fontsize=7)
+    ax.tick_params(labelsize=6)
+    lax = fig.add_axes((0.12 + bev_w, 0.04, 0.3, (bev_h - 0.3) / total))
+    lax.axis("off")
+    handles = [Patch(color=np.asarray(c.color) / 255, label=f"{c.label} {c.name}") for c in CLASSES]
+    handles.append(Patch(facecolor="k", label="0 noise"))
+    lax.legend(handles=handles, loc="center left", fontsize=8, frameon=False, ncol=2)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)
+
+
+def _generate(args: argparse.Namespace) -> int:
+    from .synthetic import generate_dataset
+
+    synth = SyntheticConfig(num_train=args.num_train, num_val=args.num_val, frames_per_scene=args.frames_per_scene,
+                            seed=args.seed, native_size=list(args.native_size))
+    grid = GridConfig(pc_range=list(args.pc_range), voxel_size=args.voxel_size)
+    root = generate_dataset(args.out, synth, grid)
+    print(f"wrote a synthetic dataset to {root}; train with data=synthetic data.root={root}")
+    return 0
+
+
+def _show(args: argparse.Namespace) -> int:
+    from .dataset import OccupancyDataset
+    from .infos import INFO_NAMES
+
+    root = Path(args.root)
+    if not root.is_dir():
+        raise DataError(f"dataset root {root} does not exist; generate one with "
+                        f"`python -m vg3s data generate --out {root}`")
+    grid = _grid_from_manifest(root, args.pc_range, args.voxel_size)
+    ds = OccupancyDataset(root, args.info or INFO_NAMES[args.split], args.occ_dir, grid)
+    if not 0 <= args.index < len(ds):
+        raise DataError(f"--index {args.index} is outside the {len(ds)} samples of {ds.info_path}")
+    render_sample_figure(ds[args.index], grid.pc_range, args.output)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def _infos(args: argparse.Namespace) -> int:
+    from .nuscenes import build_nuscenes_infos
+
+    for split, path in build_nuscenes_infos(args.root, args.version, args.out).items():
+        print(f"{split}: {path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the data CLI; returns the exit status (2 with a one-line message on bad data)."""
+    args = _parser().parse_args(argv)
+    try:
+        return {"generate": _generate, "show": _show, "infos": _infos}[args.command](args)
+    except DataError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
