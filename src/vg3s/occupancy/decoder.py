@@ -1,0 +1,126 @@
+"""GaussianFormer-2 decoder: the adapter's feature pyramid -> semantic 3D Gaussians, one set per block.
+
+    pyramid ──lifter──> anchors [B, J, 28] (+ depth logits)
+            ──4 x EncoderBlock (deformable, FFN, sparse conv, FFN, refine)──> GaussianSet per block
+
+Paper (VG3S, Implementation Details): 4 blocks, J = 25,600, D = 128, view-guided deformable attention;
+everything else follows the reference ``config/prob/nuscenes_gs25600.py``. Instance features start at
+zero (reference ``feat_grad=False``); the anchor embedding is shared by the blocks and recomputed after
+every refinement.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from vg3s.interfaces import ContractError, FeaturePyramid, GaussianSet, VoxelGrid
+
+from .anchors import AnchorSpace
+from .config import DecoderConfig, DecoderConfigError
+from .encoder import EncoderBlock
+from .layers import AnchorEncoder
+from .lifter import GaussianLifter
+
+__all__ = ["DecoderOutput", "GaussianDecoder"]
+
+
+@dataclass
+class DecoderOutput:
+    """What :class:`GaussianDecoder` returns.
+
+    Attributes:
+        gaussians: one :class:`GaussianSet` per block (``[B, J, ...]``); the last one is the prediction
+            (the reference supervises and renders only the last, ``apply_loss_type='random_1'``).
+        depth_logits: ``[B, S, h, w, bins + 1]`` initializer logits for
+            :func:`vg3s.occupancy.lifter.pixel_distribution_loss`, or ``None`` with ``init="random"``.
+    """
+
+    gaussians: list[GaussianSet]
+    depth_logits: Tensor | None = None
+
+    @property
+    def final(self) -> GaussianSet:
+        return self.gaussians[-1]
+
+
+def _as_config(cfg: DecoderConfig | Mapping[str, Any]) -> DecoderConfig:
+    if isinstance(cfg, DecoderConfig):
+        return cfg.validate()
+    known = {f.name for f in dataclasses.fields(DecoderConfig)}
+    unknown = sorted(str(k) for k in cfg if k not in known and k != "_target_")
+    if unknown:
+        raise DecoderConfigError(f"unknown model.decoder keys {unknown}; valid keys: {sorted(known)}")
+    values = {k: list(v) if isinstance(v, Sequence) and not isinstance(v, str) else v
+              for k, v in cfg.items() if k in known}
+    return DecoderConfig(**values)
+
+
+class GaussianDecoder(nn.Module):
+    """``(FeaturePyramid, lidar2img, image_size) -> DecoderOutput``.
+
+    Args:
+        cfg: a :class:`DecoderConfig` or a mapping of its fields (e.g. the Hydra node ``model.decoder``).
+        grid: the occupancy grid; its ``pc_range`` bounds the Gaussian means.
+    """
+
+    def __init__(self, cfg: DecoderConfig | Mapping[str, Any], grid: VoxelGrid) -> None:
+        super().__init__()
+        self.cfg = cfg = _as_config(cfg)
+        self.grid = grid
+        self.space = AnchorSpace(grid.pc_range, tuple(cfg.scale_range))  # type: ignore[arg-type]
+        self.lifter = GaussianLifter(cfg, self.space, grid.pc_range)
+        self.anchor_encoder = AnchorEncoder(cfg.dim)
+        self.blocks = nn.ModuleList(EncoderBlock(cfg, self.space, grid.pc_range) for _ in range(cfg.num_blocks))
+        for block in self.blocks:
+            block.reset_parameters()
+
+    def check_inputs(self, pyramid: FeaturePyramid, lidar2img: Tensor, image_size: tuple[int, int]) -> None:
+        """Raise a :class:`ContractError` naming the mismatch between the inputs and this decoder."""
+        cfg = self.cfg
+        if len(pyramid.levels) != cfg.num_levels:
+            raise ContractError(f"GaussianDecoder was built for num_levels={cfg.num_levels} pyramid levels but the "
+                                f"adapter gave {len(pyramid.levels)}; set model.decoder.num_levels="
+                                f"{len(pyramid.levels)}")
+        b, s, d = pyramid.levels[0].shape[:3]
+        for k, x in enumerate(pyramid.levels):
+            if tuple(x.shape[:3]) != (b, s, cfg.dim):
+                raise ContractError(f"FeaturePyramid.levels[{k}] is {tuple(x.shape)} but the decoder needs "
+                                    f"[{b}, {s}, {cfg.dim}, h, w]; the adapter's out_dim must equal model.decoder.dim")
+            if not torch.isfinite(x).all():
+                raise ContractError(f"FeaturePyramid.levels[{k}] has NaN/inf values; the adapter diverged (lower the "
+                                    "learning rate or enable gradient clipping)")
+        if tuple(lidar2img.shape) != (b, s, 4, 4):
+            raise ContractError(f"lidar2img must be [{b}, {s}, 4, 4] (the current frame's cameras), got "
+                                f"{tuple(lidar2img.shape)}")
+        if not torch.isfinite(lidar2img).all():
+            raise ContractError("lidar2img has NaN/inf entries; check the calibration of this sample")
+        if len(image_size) != 2 or min(int(v) for v in image_size) < 1:
+            raise ContractError(f"image_size must be (H, W) > 0, got {image_size}")
+
+    def forward(self, pyramid: FeaturePyramid, lidar2img: Tensor, image_size: tuple[int, int]) -> DecoderOutput:
+        """Decode Gaussians.
+
+        Args:
+            pyramid: ``K`` levels ``[B, S, D, h_k, w_k]``.
+            lidar2img: ``[B, S, 4, 4]`` LiDAR -> pixel projections of the images the pyramid came from.
+            image_size: ``(H, W)`` of those images.
+        """
+        self.check_inputs(pyramid, lidar2img, image_size)
+        image_size = (int(image_size[0]), int(image_size[1]))
+        lidar2img = lidar2img.float()
+        anchor, depth_logits = self.lifter(pyramid.levels, lidar2img, image_size)
+        feature = anchor.new_zeros(*anchor.shape[:2], self.cfg.dim)
+        embed = self.anchor_encoder(anchor)
+        outputs = []
+        for i, block in enumerate(self.blocks):
+            feature, anchor = block(feature, anchor, embed, pyramid.levels, lidar2img, image_size)
+            outputs.append(self.space.gaussians(anchor))
+            if i + 1 < len(self.blocks):
+                embed = self.anchor_encoder(anchor)
+        return DecoderOutput(outputs, depth_logits)

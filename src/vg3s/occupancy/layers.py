@@ -1,0 +1,51 @@
+"""Small building blocks of the GaussianFormer-2 encoder (reference ``model/encoder/gaussian_encoder``)."""
+
+from __future__ import annotations
+
+from torch import Tensor, nn
+
+from .anchors import OPA, ROT, SCALE, SEM, XYZ
+
+__all__ = ["linear_relu_ln", "AnchorEncoder", "AsymmetricFFN"]
+
+
+def linear_relu_ln(dim: int, in_loops: int, out_loops: int, input_dim: int | None = None) -> nn.Sequential:
+    """``([Linear, ReLU] * in_loops + [LayerNorm]) * out_loops`` (reference ``linear_relu_ln``)."""
+    layers: list[nn.Module] = []
+    width = dim if input_dim is None else input_dim
+    for _ in range(out_loops):
+        for _ in range(in_loops):
+            layers += [nn.Linear(width, dim), nn.ReLU(inplace=True)]
+            width = dim
+        layers.append(nn.LayerNorm(dim))
+    return nn.Sequential(*layers)
+
+
+class AnchorEncoder(nn.Module):
+    """Anchor embedding (reference ``SparseGaussian3DEncoder``): ``[B, J, 28] -> [B, J, D]``.
+
+    One ``[Linear, ReLU, LN] x 2`` MLP per property group (xyz, scale, rotation, opacity, semantics) on
+    the raw logit-space values, summed, then one more such MLP.
+    """
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.parts = nn.ModuleList(linear_relu_ln(dim, 1, 2, s.stop - s.start) for s in (XYZ, SCALE, ROT, OPA, SEM))
+        self.output = linear_relu_ln(dim, 1, 2)
+
+    def forward(self, anchor: Tensor) -> Tensor:
+        embed = sum(mlp(anchor[..., s]) for mlp, s in zip(self.parts, (XYZ, SCALE, ROT, OPA, SEM)))
+        return self.output(embed)
+
+
+class AsymmetricFFN(nn.Module):
+    """``Linear(D, H) -> ReLU -> Dropout -> Linear(H, D) -> Dropout`` without identity (``add_identity=False``)."""
+
+    def __init__(self, dim: int, hidden: int, dropout: float) -> None:
+        super().__init__()
+        self.layers = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
+                                    nn.Linear(hidden, dim), nn.Dropout(dropout))
+
+    def forward(self, x: Tensor) -> Tensor:
+        """``[..., D] -> [..., D]``."""
+        return self.layers(x)

@@ -1,0 +1,180 @@
+"""Sparse 3D convolution self-encoding over voxelized Gaussian means (reference ``SparseConv3D``).
+
+The Gaussian means are voxelized on a ``spconv_voxel_size`` grid (1.0 m -> 100 x 100 x 8 for the paper's
+range), passed through ``spconv_layers`` x [SubMConv3d k=5, LayerNorm, ReLU] and a Linear
+(``use_multi_layer=True, use_out_proj=True``), and every Gaussian reads the output of its voxel.
+
+Duplicates: several Gaussians often share a voxel. The reference hands the duplicated coordinates to
+``spconv`` unchanged, whose hash table then keeps one arbitrary row per coordinate. Here the features of
+the Gaussians in a voxel are **averaged** into one active site, the convolution runs on the unique sites,
+and the result is scattered back, so the output does not depend on the order of the Gaussians and equals
+a dense ``Conv3d`` on the mean-voxelized grid read at the active sites.
+
+The convolution itself is pure PyTorch: active sites are keyed ``((b X + x) Y + y) Z + z``, sorted, and the
+``k^3`` neighbour lookups done with ``searchsorted`` (a "rulebook" built once per call and shared by the
+stacked layers); each layer is one gather, ``k^3`` matmuls on the matched pairs and one ``index_add_``.
+The weight uses ``nn.Conv3d``'s layout ``[C_out, C_in, k, k, k]`` (``spconv`` 2.x stores
+``[C_out, k, k, k, C_in]``, a permute away), so an ``spconv.SubMConv3d`` fed the same unique sites gives
+the same result.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["Voxelization", "voxelize", "Rulebook", "build_rulebook", "SubMConv3d", "SparseConvEncoder"]
+
+
+@dataclass
+class Voxelization:
+    """Unique active sites of a batch of points.
+
+    Attributes:
+        keys: ``[N]`` sorted int64 site keys ``((b X + x) Y + y) Z + z``.
+        coords: ``[N, 4]`` ``(b, x, y, z)`` of each site.
+        inverse: ``[B * J]`` site of each point.
+        shape: ``(X, Y, Z)`` grid size.
+    """
+
+    keys: Tensor
+    coords: Tensor
+    inverse: Tensor
+    shape: tuple[int, int, int]
+
+    @property
+    def num_sites(self) -> int:
+        return self.keys.shape[0]
+
+    def pool(self, values: Tensor) -> Tensor:
+        """Mean of ``values [B * J, C]`` per site -> ``[N, C]``."""
+        n = self.num_sites
+        total = values.new_zeros(n, values.shape[1]).index_add_(0, self.inverse, values)
+        count = torch.bincount(self.inverse, minlength=n).clamp(min=1).to(values.dtype)
+        return total / count[:, None]
+
+
+def voxelize(points: Tensor, lower: tuple[float, float, float], voxel_size: float,
+             shape: tuple[int, int, int]) -> Voxelization:
+    """Voxelize ``points [B, J, 3]`` (metres) with ``floor((p - lower) / voxel_size)`` clamped to the grid."""
+    b, j = points.shape[:2]
+    lo = points.new_tensor(lower)
+    dims = torch.tensor(shape, device=points.device)
+    idx = torch.floor((points.detach() - lo) / voxel_size).long().clamp(min=0).minimum(dims - 1)
+    batch = torch.arange(b, device=points.device).view(b, 1).expand(b, j)
+    x, y, z = idx.unbind(-1)
+    keys = ((batch * shape[0] + x) * shape[1] + y) * shape[2] + z
+    uniq, inverse = torch.unique(keys.reshape(-1), sorted=True, return_inverse=True)
+    coords = torch.stack(_unkey(uniq, shape), dim=1)
+    return Voxelization(uniq, coords, inverse, shape)
+
+
+def _unkey(keys: Tensor, shape: tuple[int, int, int]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    x_, y_, z_ = shape
+    z = keys % z_
+    y = (keys // z_) % y_
+    x = (keys // (z_ * y_)) % x_
+    return keys // (z_ * y_ * x_), x, y, z
+
+
+@dataclass
+class Rulebook:
+    """Neighbour pairs of a sub-manifold convolution, grouped by kernel offset.
+
+    Attributes:
+        out_rows, in_rows: ``[M]`` site pairs, ``in = out + offset``; all pairs of offset ``o`` are contiguous.
+        counts: pairs per offset (``k^3`` entries, row-major over the kernel indices ``(i, j, l)``).
+    """
+
+    out_rows: Tensor
+    in_rows: Tensor
+    counts: list[int]
+
+
+def build_rulebook(vox: Voxelization, kernel_size: int) -> Rulebook:
+    """Find, for every kernel offset, the active sites whose neighbour at that offset is also active."""
+    r = kernel_size // 2
+    rng = torch.arange(-r, r + 1, device=vox.keys.device)
+    offsets = torch.stack(torch.meshgrid(rng, rng, rng, indexing="ij"), dim=-1).reshape(-1, 3)  # [k^3, 3]
+    dims = torch.tensor(vox.shape, device=vox.keys.device)
+    nbr = vox.coords[None, :, 1:] + offsets[:, None]  # [k^3, N, 3]
+    inside = ((nbr >= 0) & (nbr < dims)).all(-1)
+    x_, y_, z_ = vox.shape
+    nkeys = ((vox.coords[None, :, 0] * x_ + nbr[..., 0]) * y_ + nbr[..., 1]) * z_ + nbr[..., 2]
+    pos = torch.searchsorted(vox.keys, nkeys.clamp(min=0)).clamp(max=max(vox.num_sites - 1, 0))
+    found = inside & (vox.keys[pos] == nkeys)  # [k^3, N]
+    off_idx, out_rows = found.nonzero(as_tuple=True)  # sorted by offset
+    counts = torch.bincount(off_idx, minlength=offsets.shape[0]).tolist()
+    return Rulebook(out_rows, pos[off_idx, out_rows], counts)
+
+
+class SubMConv3d(nn.Module):
+    """Sub-manifold 3D convolution (outputs only at active sites), bias included as in ``spconv``.
+
+    Args:
+        in_channels, out_channels: widths.
+        kernel_size: odd cube size ``k``.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int) -> None:
+        super().__init__()
+        self.kernel_size = kernel_size
+        self.weight = nn.Parameter(torch.empty(out_channels, in_channels, kernel_size, kernel_size, kernel_size))
+        self.bias = nn.Parameter(torch.empty(out_channels))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        # nn.Conv3d's default initialisation
+        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
+        bound = 1.0 / math.sqrt(self.weight[0].numel())
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: Tensor, rules: Rulebook) -> Tensor:
+        """``x [N, C_in]`` site features -> ``[N, C_out]``."""
+        # the weight dtype (float32) even under autocast: the k^3 per-offset matmuls are small, and on CPU a
+        # bf16 matmul of ~13 x 64 x 64 costs ~45 us of fixed overhead against ~2 us in float32
+        with torch.autocast(x.device.type, enabled=False):
+            x = x.to(self.weight.dtype)
+            # unbind (not kernels[o]) so the backward stacks the k^3 kernel grads in one op
+            kernels = self.weight.flatten(2).permute(2, 1, 0).contiguous().unbind(0)  # k^3 x [C_in, C_out]
+            gathered = x[rules.in_rows].split(rules.counts)
+            parts = [xs @ kernels[o] for o, xs in enumerate(gathered) if xs.shape[0] > 0]
+            contrib = torch.cat(parts)  # never empty: every site is its own centre neighbour
+            out = self.bias.expand(x.shape[0], -1).clone()
+            return out.index_add_(0, rules.out_rows, contrib)
+
+
+class SparseConvEncoder(nn.Module):
+    """``layers`` x [SubMConv3d, LN, ReLU] + Linear over the voxelized Gaussian means: ``[B, J, D] -> [B, J, D]``.
+
+    Args:
+        dim: ``D``.
+        pc_range: metres; the grid covers it with ``ceil(extent / voxel_size)`` voxels per axis.
+        voxel_size: voxel edge (reference 1.0 m).
+        kernel_size: (5).
+        layers: (3).
+    """
+
+    def __init__(self, dim: int, pc_range: tuple[float, ...], voxel_size: float, kernel_size: int = 5,
+                 layers: int = 3) -> None:
+        super().__init__()
+        self.lower = tuple(float(v) for v in pc_range[:3])
+        self.voxel_size = float(voxel_size)
+        self.shape = tuple(max(1, math.ceil((pc_range[a + 3] - pc_range[a]) / voxel_size - 1e-6)) for a in range(3))
+        self.kernel_size = kernel_size
+        self.convs = nn.ModuleList(SubMConv3d(dim, dim, kernel_size) for _ in range(layers))
+        self.norms = nn.ModuleList(nn.LayerNorm(dim) for _ in range(layers))
+        self.output_proj = nn.Linear(dim, dim)
+
+    def forward(self, feature: Tensor, means: Tensor) -> Tensor:
+        """``feature [B, J, D]``, ``means [B, J, 3]`` metres -> ``[B, J, D]``."""
+        b, j, d = feature.shape
+        vox = voxelize(means, self.lower, self.voxel_size, self.shape)  # type: ignore[arg-type]
+        rules = build_rulebook(vox, self.kernel_size)
+        x = vox.pool(feature.reshape(b * j, d))
+        for conv, norm in zip(self.convs, self.norms):
+            x = torch.relu(norm(conv(x, rules)))
+        return self.output_proj(x[vox.inverse]).view(b, j, d)

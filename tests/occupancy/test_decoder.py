@@ -1,0 +1,119 @@
+"""GaussianDecoder end to end on tiny settings: shapes, gradients, batching, input errors."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from vg3s.interfaces import ContractError, FeaturePyramid, GaussianSet, VoxelGrid
+from vg3s.occupancy.config import DecoderConfig, DecoderConfigError
+from vg3s.occupancy.decoder import GaussianDecoder
+from vg3s.occupancy.lifter import pixel_distribution_loss
+from vg3s.occupancy.rig import surround_rig
+
+GRID = VoxelGrid((-10.0, -10.0, -2.0, 10.0, 10.0, 2.0), 1.0)
+IMAGE = (32, 64)
+SIZES = [(8, 16), (4, 8), (2, 4), (1, 2)]
+TINY = {"num_gaussians": 64, "num_random": 16, "dim": 32, "num_blocks": 2, "ffn_dim": 64, "depth_bins": 16,
+        "depth_range": [1.0, 15.0]}
+
+
+def _pyramid(batch: int, cams: int = 2, dim: int = 32, grad: bool = False) -> FeaturePyramid:
+    levels = [torch.randn(batch, cams, dim, h, w, requires_grad=grad) for h, w in SIZES]
+    return FeaturePyramid(levels, [4.0, 8.0, 16.0, 32.0])
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_shapes_and_ranges(dtype: str) -> None:
+    torch.manual_seed(0)
+    dec = GaussianDecoder(DecoderConfig(**TINY, compute_dtype=dtype), GRID)
+    out = dec(_pyramid(2), surround_rig(2, 2, IMAGE), IMAGE)
+    assert len(out.gaussians) == 2 and out.final is out.gaussians[-1]
+    assert out.depth_logits.shape == (2, 2, 4, 8, 17)  # depth_level 1, 16 bins + empty
+    for g in out.gaussians:
+        assert isinstance(g, GaussianSet) and g.means.shape == (2, 64, 3) and g.semantics.shape == (2, 64, 17)
+        assert g.means.dtype == torch.float32
+        g.check_finite()
+        assert ((g.scales >= 0.01) & (g.scales <= 1.8)).all()
+        assert ((g.means >= torch.tensor([-10.0, -10, -2])) & (g.means <= torch.tensor([10.0, 10, 2]))).all()
+
+
+def test_every_trainable_parameter_gets_a_finite_gradient() -> None:
+    torch.manual_seed(0)
+    dec = GaussianDecoder(DecoderConfig(**TINY), GRID).train()
+    for block in dec.blocks:  # weights_fc starts at zero (uniform attention), which would stop some gradients
+        torch.nn.init.normal_(block.deformable.weights_fc.weight, std=0.1)
+    pyr = _pyramid(2, grad=True)
+    rig = surround_rig(2, 2, IMAGE)
+    out = dec(pyr, rig, IMAGE)
+    occ = torch.randint(0, 18, (2, *GRID.shape))
+    loss = pixel_distribution_loss(out.depth_logits, occ, rig, GRID, IMAGE, tuple(dec.cfg.depth_range))
+    for g in out.gaussians:
+        loss = loss + g.means.square().mean() + g.scales.mean() + g.rotations[..., 1:].sum() + g.opacities.mean()
+        loss = loss + g.semantics.square().mean()
+    loss.backward()
+    silent = []
+    for name, p in dec.named_parameters():
+        assert p.grad is not None, name
+        assert torch.isfinite(p.grad).all(), name
+        if p.grad.abs().sum() == 0:
+            silent.append(name)
+    # block 0 starts from zero instance features, so its learned key-point offsets get no weight gradient
+    assert silent == ["blocks.0.deformable.keypoints.learnable_fc.weight"]
+    assert all(torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0 for x in pyr.levels)
+
+
+@pytest.mark.parametrize("init", ["random", "distribution"])
+def test_batch_equals_separate_samples_in_eval(init: str) -> None:
+    torch.manual_seed(0)
+    cfg = DecoderConfig(**{**TINY, "init": init, "num_random": 64 if init == "random" else 16})
+    dec = GaussianDecoder(cfg, GRID).eval()
+    if init == "distribution":  # make the (random) inverse-CDF draw deterministic: one bin per pixel
+        with torch.no_grad():
+            dec.lifter.depth_head.proj.weight.zero_()
+            dec.lifter.depth_head.proj.bias.fill_(-50.0)
+            dec.lifter.depth_head.proj.bias[5] = 50.0
+    pyr = _pyramid(2)
+    rig = surround_rig(2, 2, IMAGE)
+    rig[1, :, :3, 3] += 3.0  # different extrinsics for the second sample
+    with torch.no_grad():
+        both = dec(pyr, rig, IMAGE).final
+        for i in range(2):
+            one = dec(FeaturePyramid([x[i:i + 1] for x in pyr.levels], pyr.strides), rig[i:i + 1], IMAGE).final
+            for name in ("means", "scales", "rotations", "opacities", "semantics"):
+                assert torch.allclose(getattr(both, name)[i], getattr(one, name)[0], atol=1e-4), name
+
+
+def test_random_init_has_no_depth_head() -> None:
+    dec = GaussianDecoder(DecoderConfig(**{**TINY, "init": "random", "num_random": 0}), GRID)
+    assert dec.lifter.depth_head is None and dec.lifter.random_anchors.shape == (64, 28)
+    assert dec(_pyramid(1), surround_rig(1, 2, IMAGE), IMAGE).depth_logits is None
+
+
+def test_input_errors_name_the_fix() -> None:
+    dec = GaussianDecoder(DecoderConfig(**TINY), GRID)
+    rig = surround_rig(1, 2, IMAGE)
+    pyr = _pyramid(1)
+    with pytest.raises(ContractError, match="num_levels=4 pyramid levels but the adapter gave 3"):
+        dec(FeaturePyramid(pyr.levels[:3], pyr.strides[:3]), rig, IMAGE)
+    with pytest.raises(ContractError, match="out_dim must equal model.decoder.dim"):
+        dec(_pyramid(1, dim=16), rig, IMAGE)
+    with pytest.raises(ContractError, match="lidar2img must be"):
+        dec(pyr, rig[:, :1], IMAGE)
+    bad = rig.clone()
+    bad[0, 0, 0, 0] = float("nan")
+    with pytest.raises(ContractError, match="NaN"):
+        dec(pyr, bad, IMAGE)
+    pyr.levels[2][0, 0, 0, 0, 0] = float("inf")
+    with pytest.raises(ContractError, match=r"levels\[2\] has NaN/inf"):
+        dec(pyr, rig, IMAGE)
+
+
+def test_built_from_a_mapping_with_all_errors_reported() -> None:
+    dec = GaussianDecoder({**TINY, "_target_": "ignored"}, GRID)
+    assert dec.cfg.num_gaussians == 64
+    node = OmegaConf.merge(OmegaConf.structured(DecoderConfig), TINY)  # what Hydra hands over as model.decoder
+    assert GaussianDecoder(node, GRID).cfg.depth_range == [1.0, 15.0]
+    with pytest.raises(DecoderConfigError, match="unknown model.decoder keys"):
+        GaussianDecoder({**TINY, "num_gausians": 3}, GRID)
