@@ -107,7 +107,7 @@ class ResNetVariant:
     @property
     def stage_dims(self) -> tuple[int, int, int, int]:
         """Output channels of the four stages, e.g. ``(256, 512, 1024, 2048)`` for ResNet-101."""
-        return tuple(self.width * 2**i * self.block.expansion for i in range(4))  # type: ignore[return-value]
+        return tuple(self.width * 2**i * self.block.expansion for i in range(4))
 
 
 VARIANTS: dict[str, ResNetVariant] = {

@@ -1,0 +1,136 @@
+"""Seconds per forward and peak memory of every frozen VFM, against the official inference recipe.
+
+Inputs (1 sample, 6 cameras, 1 frame):
+
+* ``paper`` -- the official sizes (``vggt-1b``, ``dggt``, ``dvgt-1``, ``vitl14_reg``, ``vitl16``) at
+  the official "crop" size of a 900 x 1600 nuScenes image: 294 x 518 (patch 14) or 288 x 512 (patch 16);
+* ``demo`` -- the ``tiny`` variants at 112 x 224.
+
+Modes, measured in the same run:
+
+* ``vg3s`` -- the default build: frozen, ``compute_dtype=bfloat16``, matmul weights cast to bf16 once,
+  SDPA attention, only the current frame's patch tokens kept per layer;
+* ``reference`` -- the official inference recipe on the same module: float32 weights under
+  ``torch.autocast(bfloat16)`` (what VGGT's README and DVGT do), so every weight is re-cast on every
+  forward. ``--reference fp32`` measures plain float32 instead.
+
+Every case runs in its own subprocess on ``--threads`` threads. After building, the process resets its
+peak-RSS counter (``/proc/self/clear_refs``), runs one warm-up forward (oneDNN kernel set-up) and then
+``--reps`` timed forwards; "peak" is the process's peak resident memory over those forwards (weights
+included), "wall" the best wall time and "cpu" the matching process CPU time / threads. The machine is
+shared, so the load average is printed with the results: wall times grow with it, CPU times much less.
+
+Run ``python benchmarks/bench_vfm.py`` (paper inputs take ~15 minutes on 2 cores) or ``--only demo``.
+The issue's target: VGGT at the paper input <= 16 s and <= 6 GB in bf16 on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+import warnings
+
+import torch
+
+FAMILIES = {  # name -> (builder path, official variant)
+    "vggt": ("vg3s.vfm.vggt:build_vggt", "vggt-1b"),
+    "dggt": ("vg3s.vfm.dggt:build_dggt", "dggt"),
+    "dvgt": ("vg3s.vfm.dvgt:build_dvgt", "dvgt-1"),
+    "dinov2": ("vg3s.vfm.dinov2:build_dinov2", "vitl14_reg"),
+    "dinov3": ("vg3s.vfm.dinov3:build_dinov3", "vitl16"),
+}
+NATIVE = (900, 1600)  # nuScenes camera images
+DEMO_SIZE = (112, 224)
+TARGET_S, TARGET_GB = 16.0, 6.0
+
+
+def _peak_rss_gb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 2**20
+    raise RuntimeError("no VmHWM in /proc/self/status")
+
+
+def run_case(family: str, scale: str, mode: str, reps: int, threads: int) -> dict:
+    """Build one VFM, time it and return the figures (runs inside the child process)."""
+    import importlib
+
+    torch.set_num_threads(threads)
+    target, official = FAMILIES[family]
+    module, fn = target.split(":")
+    build = getattr(importlib.import_module(module), fn)
+    variant = official if scale == "paper" else "tiny"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        vfm = build(variant=variant, compute_dtype="bfloat16" if mode == "vg3s" else "float32")
+    if mode == "reference":
+        vfm.compute_dtype = "bfloat16"  # float32 weights under bf16 autocast, the official recipe
+    h, w = vfm.preferred_image_size(NATIVE) if scale == "paper" else DEMO_SIZE
+    images = torch.rand(1, 1, 6, 3, h, w, generator=torch.Generator().manual_seed(0))
+    with open("/proc/self/clear_refs", "w") as f:  # reset the peak-RSS counter: measure the forwards only
+        f.write("5")
+    vfm(images)  # warm-up
+    walls, cpus = [], []
+    for _ in range(reps):
+        t0, c0 = time.perf_counter(), time.process_time()
+        tokens = vfm(images)
+        walls.append(time.perf_counter() - t0)
+        cpus.append((time.process_time() - c0) / threads)
+    best = min(range(reps), key=walls.__getitem__)
+    return {"family": family, "variant": variant, "scale": scale, "mode": mode, "size": [h, w],
+            "layers": len(tokens.layers), "dim": tokens.layers[0].shape[-1], "wall_s": walls[best],
+            "cpu_s": cpus[best], "peak_gb": _peak_rss_gb(), "load": os.getloadavg()[0]}
+
+
+def spawn(family: str, scale: str, mode: str, reps: int, threads: int) -> dict:
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    cmd = [sys.executable, __file__, "--case", family, scale, mode, "--reps", str(reps), "--threads", str(threads)]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if out.returncode:
+        raise RuntimeError(f"case {family} {scale} {mode} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--only", choices=("demo", "paper"), help="run one input scale only")
+    ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES))
+    ap.add_argument("--reference", choices=("autocast", "fp32"), default="autocast")
+    ap.add_argument("--reps", type=int, default=0, help="timed forwards per case (default: demo 10, paper 1)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--case", nargs=3, metavar=("FAMILY", "SCALE", "MODE"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.case:
+        print(json.dumps(run_case(*args.case, reps=max(args.reps, 1), threads=args.threads)))
+        return
+    ref_mode = "reference" if args.reference == "autocast" else "fp32"
+    scales = [args.only] if args.only else ["demo", "paper"]
+    print(f"torch {torch.__version__}, {args.threads} threads, reference = "
+          f"{'fp32 weights + bf16 autocast' if ref_mode == 'reference' else 'plain fp32'}")
+    print("| VFM | input | N x D_V | vg3s wall / cpu | vg3s peak | reference wall / cpu | reference peak "
+          "| speed-up (wall / cpu) | load |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for scale in scales:
+        reps = args.reps or (10 if scale == "demo" else 1)
+        for fam in args.families:
+            ours = spawn(fam, scale, "vg3s", reps, args.threads)
+            ref = spawn(fam, scale, ref_mode, reps, args.threads)
+            h, w = ours["size"]
+            print(f"| {fam} `{ours['variant']}` | 1x6x{h}x{w} | {ours['layers']} x {ours['dim']} "
+                  f"| {ours['wall_s']:.3f} s / {ours['cpu_s']:.3f} s | {ours['peak_gb']:.2f} GB "
+                  f"| {ref['wall_s']:.3f} s / {ref['cpu_s']:.3f} s | {ref['peak_gb']:.2f} GB "
+                  f"| {ref['wall_s'] / ours['wall_s']:.2f}x / {ref['cpu_s'] / ours['cpu_s']:.2f}x "
+                  f"| {max(ours['load'], ref['load']):.1f} |", flush=True)
+            if fam == "vggt" and scale == "paper":
+                ok = ours["wall_s"] <= TARGET_S and ours["peak_gb"] <= TARGET_GB
+                print(f"VGGT target (<= {TARGET_S:.0f} s, <= {TARGET_GB:.0f} GB): {'met' if ok else 'NOT met'}",
+                      flush=True)
+
+
+if __name__ == "__main__":
+    main()

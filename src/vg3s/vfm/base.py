@@ -1,0 +1,113 @@
+"""The VFM wrapper every built-in family uses, and the builder steps they share.
+
+A family module (``dinov2.py``, ``vggt.py``, ...) defines an *encoder*: an ``nn.Module`` whose
+attribute names are the official ones, mapping ImageNet-normalised images
+``[B, T, S, 3, H, W]`` to the per-layer patch tokens of frame ``T - 1`` (``N`` tensors
+``[B, S, h*w, D_j]``). :class:`EncoderVFM` adds what the :class:`~vg3s.interfaces.VFM` contract
+asks for: the ImageNet normalisation (mean / std as in the official code, non-persistent so
+that the state dict stays the official one), the frame selection and the token layout.
+
+:func:`finish_build` loads the official weights (or warns loudly) and, for a frozen bf16 VFM,
+casts the matmul weights (``nn.Linear`` / ``nn.Conv2d``) to bf16 once: autocast would
+otherwise re-cast every weight on every forward. Norms, LayerScale, special tokens and
+position tables stay float32, so the numerics are those of autocast over float32 weights.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Callable, Mapping
+from typing import ClassVar, TypeVar
+
+import torch
+from torch import Tensor, nn
+
+from vg3s.interfaces import VFM, ContractError, VFMTokens
+from vg3s.vfm.checkpoint import CheckpointLayout, load_weights, warn_random_init
+
+__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "EncoderVFM", "pick_variant", "finish_build", "build_variant",
+           "cast_matmul_weights_"]
+
+V = TypeVar("V", bound="EncoderVFM")
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class EncoderVFM(VFM):
+    """A frozen-by-default VFM around one official-layout ``encoder``.
+
+    The encoder provides ``patch_size``, ``num_layers``, ``token_dims``, ``temporal`` (whether
+    it attends across the ``T`` frames; otherwise only frame ``T - 1`` is passed) and
+    ``forward(images [B, T', S, 3, H, W]) -> list of [B, S, h*w, D_j]``.
+    Subclasses set :attr:`layout` and :attr:`default_width`.
+    """
+
+    layout: ClassVar[CheckpointLayout]
+
+    def __init__(self, encoder: nn.Module, *, variant: str, frozen: bool = True,
+                 compute_dtype: str = "bfloat16") -> None:
+        super().__init__(frozen=frozen, compute_dtype=compute_dtype)
+        self.encoder = encoder
+        self.variant = variant
+        self.patch_size = int(encoder.patch_size)
+        self.num_layers = int(encoder.num_layers)
+        self.token_dims = tuple(encoder.token_dims)
+        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(3, 1, 1), persistent=False)
+        self.freeze_()
+
+    def forward_tokens(self, images: Tensor) -> VFMTokens:
+        """``images [B, T, S, 3, H, W]`` in [0, 1] -> ``N`` layers ``[B, S, h*w, D_j]`` of frame ``T - 1``."""
+        if not torch.isfinite(images).all():
+            bad = int((~torch.isfinite(images)).sum())
+            raise ContractError(f"{type(self).__name__}: the images hold {bad} NaN/inf values; check the data "
+                                f"loader and augmentations")
+        if not self.encoder.temporal:
+            images = images[:, -1:]
+        x = (images.float() - self.pixel_mean) / self.pixel_std
+        layers = self.encoder(x)
+        h, w = images.shape[-2] // self.patch_size, images.shape[-1] // self.patch_size
+        n = len(layers)
+        return VFMTokens(layers, [(h, w)] * n, [self.patch_size] * n, (images.shape[-2], images.shape[-1]))
+
+    def extra_repr(self) -> str:
+        return (f"variant={self.variant!r}, layers={self.num_layers}, dims={self.token_dims[0]}, "
+                f"patch={self.patch_size}, frozen={self.frozen}, compute_dtype={self.compute_dtype}")
+
+
+def pick_variant(family: str, variant: str, table: Mapping[str, Callable[..., V]]) -> Callable[..., V]:
+    """``table[variant]`` or a :class:`ValueError` naming the valid variants and close matches."""
+    if variant in table:
+        return table[variant]
+    close = difflib.get_close_matches(str(variant), list(table), n=3, cutoff=0.5)
+    hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+    raise ValueError(f"unknown {family} variant {variant!r}.{hint} Choose vfm.variant from: {', '.join(table)}")
+
+
+def cast_matmul_weights_(module: nn.Module, dtype: torch.dtype) -> nn.Module:
+    """Cast the weights and biases of every ``nn.Linear`` / ``nn.Conv2d`` in ``module`` to ``dtype`` in place."""
+    for m in module.modules():
+        if isinstance(m, (nn.Linear, nn.Conv2d)):
+            for p in (m.weight, m.bias):
+                if p is not None:
+                    p.data = p.data.to(dtype)
+    return module
+
+
+def finish_build(vfm: V, weights: str | None) -> V:
+    """Load ``weights`` into ``vfm.encoder`` (strict) or warn that it is random; cast for frozen bf16."""
+    layout = vfm.layout
+    if weights:
+        load_weights(vfm.encoder, weights, layout, vfm.variant)
+    else:
+        warn_random_init(layout.family, vfm.variant, layout.files)
+    if vfm.frozen and vfm.compute_dtype == "bfloat16":
+        cast_matmul_weights_(vfm, torch.bfloat16)
+    return vfm
+
+
+def build_variant(family: str, table: Mapping[str, Callable[..., V]], variant: str, weights: str | None,
+                  frozen: bool, compute_dtype: str) -> V:
+    """What every ``build_<family>`` does: look the variant up, build it, then :func:`finish_build`."""
+    vfm = pick_variant(family, variant, table)(frozen=frozen, compute_dtype=compute_dtype)
+    return finish_build(vfm, weights)

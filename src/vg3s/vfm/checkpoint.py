@@ -1,0 +1,203 @@
+"""Loading official VFM checkpoints with strict key matching.
+
+Every family declares a :class:`CheckpointLayout`: the prefix its encoder carries in the
+official full-model file (``aggregator.`` for VGGT / DGGT / DVGT, none for the DINO backbone
+files) and the prefixes of the official modules vg3s does not use (prediction heads), which
+are dropped on purpose and counted in the log. Everything else must match the encoder one to
+one: :func:`load_weights` raises a :class:`CheckpointMismatchError` listing missing keys,
+unexpected keys and shape mismatches before anything is copied.
+
+Files are read without executing code: ``.pt`` / ``.pth`` / ``.bin`` / ``.ckpt`` through
+``torch.load(weights_only=True)`` (memory-mapped when the file allows it), ``.safetensors``
+through safetensors. Training wrappers are unwrapped (``{"model": ...}`` as DVGT saves,
+``{"state_dict": ...}``) and a DDP ``module.`` prefix is stripped.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+__all__ = [
+    "CheckpointLayout",
+    "CheckpointError",
+    "CheckpointMismatchError",
+    "RandomInitWarning",
+    "read_state_dict",
+    "select_state",
+    "load_weights",
+    "warn_random_init",
+]
+
+logger = logging.getLogger(__name__)
+
+_TORCH_SUFFIXES = (".pt", ".pth", ".bin", ".ckpt")
+_WRAPPER_KEYS = ("model", "state_dict", "module")
+_SHOW = 12  # keys listed per category in a mismatch error
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file that cannot be read or used."""
+
+
+class CheckpointMismatchError(CheckpointError):
+    """Keys or shapes of a checkpoint do not match the module (strict loading)."""
+
+    def __init__(self, msg: str, missing: list[str], unexpected: list[str],
+                 mismatched: list[tuple[str, tuple[int, ...], tuple[int, ...]]]) -> None:
+        super().__init__(msg)
+        self.missing, self.unexpected, self.mismatched = missing, unexpected, mismatched
+
+
+class RandomInitWarning(UserWarning):
+    """A VFM was built without weights: its tokens are random features."""
+
+
+@dataclass(frozen=True)
+class CheckpointLayout:
+    """How an official checkpoint maps onto a VFM encoder.
+
+    Attributes:
+        family: name used in messages, e.g. ``"VGGT"``.
+        prefix: prefix of the encoder's keys in the official file (stripped); a file without
+            any key under it is taken as the encoder alone.
+        dropped: prefixes of official modules vg3s does not use (heads); dropped and counted.
+        files: the official file names, for error messages.
+    """
+
+    family: str
+    prefix: str = ""
+    dropped: tuple[str, ...] = ()
+    files: str = ""
+
+
+def _unwrap(obj: object, path: Path) -> dict[str, Tensor]:
+    while isinstance(obj, Mapping) and not any(isinstance(v, Tensor) for v in obj.values()):
+        inner = next((obj[k] for k in _WRAPPER_KEYS if isinstance(obj.get(k), Mapping)), None)
+        if inner is None:
+            break
+        obj = inner
+    if not isinstance(obj, Mapping) or not obj:
+        raise CheckpointError(f"checkpoint {path} holds {type(obj).__name__}, not a state dict of tensors; "
+                              f"save the model with torch.save(model.state_dict(), ...)")
+    bad = [k for k, v in obj.items() if not isinstance(v, Tensor)]
+    if bad:
+        raise CheckpointError(f"checkpoint {path} has non-tensor entries {bad[:5]}; it is not a plain state dict")
+    state = dict(obj)
+    if all(k.startswith("module.") for k in state):  # saved from a DistributedDataParallel wrapper
+        state = {k[len("module."):]: v for k, v in state.items()}
+    return state
+
+
+def read_state_dict(path: str | Path) -> dict[str, Tensor]:
+    """Read a state dict from ``.pt`` / ``.pth`` / ``.bin`` / ``.ckpt`` or ``.safetensors`` without running code.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        CheckpointError: unknown suffix, corrupt / truncated file, or not a state dict.
+    """
+    path = Path(path).expanduser()
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint file {path} does not exist; fix vfm.weights or unset it")
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".safetensors":
+            from safetensors.torch import load_file
+
+            obj: object = load_file(str(path), device="cpu")
+        elif suffix in _TORCH_SUFFIXES:
+            try:
+                obj = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+            except RuntimeError as e:  # legacy (non-zip) files cannot be memory-mapped
+                if "mmap" not in str(e):
+                    raise
+                obj = torch.load(path, map_location="cpu", weights_only=True)
+        else:
+            raise CheckpointError(f"checkpoint {path}: unsupported file type {suffix!r}; use one of "
+                                  f"{', '.join(_TORCH_SUFFIXES)} or .safetensors")
+    except CheckpointError:
+        raise
+    except Exception as e:  # torch / safetensors raise many types for damaged files
+        # torch's own text is long and suggests weights_only=False, which vg3s never does: keep its first line
+        reason = (str(e).strip().splitlines() or [""])[0][:200]
+        raise CheckpointError(f"could not read checkpoint {path} ({type(e).__name__}: {reason}); the file is corrupt, "
+                              f"truncated or holds pickled objects other than tensors -- download it again") from e
+    return _unwrap(obj, path)
+
+
+def select_state(state: Mapping[str, Tensor], layout: CheckpointLayout) -> tuple[dict[str, Tensor], dict[str, int]]:
+    """Strip ``layout.prefix`` and drop the unused heads.
+
+    Returns:
+        ``(encoder_state, dropped)`` where ``dropped`` counts the dropped keys per head prefix.
+        Keys that are neither under the prefix nor dropped stay in ``encoder_state`` under their
+        own name, so that strict matching reports them as unexpected.
+    """
+    p = layout.prefix
+    has_prefix = bool(p) and any(k.startswith(p) for k in state)
+    kept: dict[str, Tensor] = {}
+    dropped: dict[str, int] = {}
+    for key, value in state.items():
+        if has_prefix and key.startswith(p):
+            kept[key[len(p):]] = value
+            continue
+        head = next((d for d in layout.dropped if key.startswith(d)), None)
+        if head is not None:
+            dropped[head] = dropped.get(head, 0) + 1
+        else:
+            kept[key] = value
+    return kept, dropped
+
+
+def _listing(what: str, items: list[str]) -> str:
+    more = f" (+{len(items) - _SHOW} more)" if len(items) > _SHOW else ""
+    return f"\n  {len(items)} {what}: {', '.join(items[:_SHOW])}{more}"
+
+
+def _check_strict(module: nn.Module, state: Mapping[str, Tensor], where: str) -> None:
+    expected = module.state_dict()
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    mismatched = [(k, tuple(state[k].shape), tuple(v.shape)) for k, v in expected.items()
+                  if k in state and tuple(state[k].shape) != tuple(v.shape)]
+    if missing or unexpected or mismatched:
+        msg = f"{where} does not match the model (strict loading)"
+        if missing:
+            msg += _listing("missing keys", missing)
+        if unexpected:
+            msg += _listing("unexpected keys", unexpected)
+        if mismatched:
+            msg += _listing("shape mismatches", [f"{k}: checkpoint {a} vs model {b}" for k, a, b in mismatched])
+        msg += "\nPick the variant the checkpoint was trained as (vfm.variant=...) or the matching checkpoint."
+        raise CheckpointMismatchError(msg, missing, unexpected, mismatched)
+    for k, v in state.items():
+        if v.is_floating_point() and not torch.isfinite(v).all():
+            raise CheckpointError(f"{where}: tensor {k!r} has NaN/inf values; the file is damaged")
+
+
+def load_weights(module: nn.Module, path: str | Path, layout: CheckpointLayout, variant: str = "") -> dict[str, int]:
+    """Load the official checkpoint at ``path`` into ``module`` strictly; return the dropped-key counts."""
+    kept, dropped = select_state(read_state_dict(path), layout)
+    where = f"{layout.family} checkpoint {path}" + (f" for variant {variant!r}" if variant else "")
+    _check_strict(module, kept, where)
+    module.load_state_dict(kept, strict=True)
+    n_drop = sum(dropped.values())
+    heads = ", ".join(f"{k.rstrip('.')} ({n})" for k, n in dropped.items()) or "none"
+    logger.info("%s: loaded %d tensors; dropped %d keys of unused modules on purpose: %s",
+                where, len(kept), n_drop, heads)
+    return dropped
+
+
+def warn_random_init(family: str, variant: str, files: str = "") -> None:
+    """The loud warning for a VFM built without ``vfm.weights`` (logged and raised as a warning)."""
+    hint = f" ({files})" if files else ""
+    msg = (f"{family} variant {variant!r} is RANDOMLY INITIALISED: no vfm.weights given, so its tokens carry no "
+           f"pretrained geometry. Set vfm.weights=PATH to the official checkpoint{hint} for real results.")
+    logger.warning(msg)
+    warnings.warn(msg, RandomInitWarning, stacklevel=3)
