@@ -1,0 +1,90 @@
+"""OccupancyLoss: weighted CE on probabilities + Lovasz, noise voxels excluded."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from vg3s.interfaces import ContractError
+from vg3s.occupancy.loss import MANUAL_CLASS_WEIGHTS, OccupancyLoss
+from vg3s.occupancy.lovasz import lovasz_softmax
+
+
+def val(t: torch.Tensor) -> float:
+    return float(t.detach())
+
+
+def sample(seed: int = 0, shape=(2, 3, 3, 2)):
+    g = torch.Generator().manual_seed(seed)
+    probs = torch.softmax(2 * torch.randn(*shape, 18, generator=g, dtype=torch.float64), -1)
+    labels = torch.randint(0, 18, shape, generator=g)
+    labels.view(-1)[:3] = torch.tensor([0, 17, 5])
+    return probs.requires_grad_(), labels
+
+
+def test_ce_and_lovasz_terms_by_hand():
+    probs, labels = sample()
+    out = OccupancyLoss()(probs, labels)
+    p, y = probs.detach().reshape(-1, 18), labels.reshape(-1)
+    w = torch.tensor(MANUAL_CLASS_WEIGHTS, dtype=torch.float64)
+    num = den = 0.0
+    for i in range(len(y)):
+        if y[i] == 0:
+            continue
+        num += -float(w[y[i]]) * math.log(min(max(float(p[i, y[i]]), 1e-6), 1 - 1e-6))
+        den += float(w[y[i]])
+    assert val(out["ce"]) == pytest.approx(10.0 * num / den, rel=1e-12)
+    keep = y != 0
+    assert val(out["lovasz"]) == pytest.approx(float(lovasz_softmax(p[keep], y[keep], ignore=17)), rel=1e-12)
+    assert val(out["loss"]) == pytest.approx(val(out["ce"] + out["lovasz"]), rel=1e-12)
+
+
+def test_noise_voxels_have_no_influence():
+    probs, labels = sample(1)
+    out = OccupancyLoss()(probs, labels)
+    out["loss"].backward()
+    noise = labels == 0
+    assert noise.any() and float(probs.grad[noise].abs().max()) == 0.0
+    assert float(probs.grad[~noise].abs().max()) > 0
+    other = probs.detach().clone()
+    other[noise] = torch.softmax(torch.randn(int(noise.sum()), 18, dtype=torch.float64), -1)
+    assert val(OccupancyLoss()(other, labels)["loss"]) == pytest.approx(val(out["loss"]), rel=1e-12)
+
+
+def test_weights_are_configurable():
+    probs, labels = sample(2)
+    base = OccupancyLoss()(probs, labels)
+    ce_only = OccupancyLoss(ce_weight=1.0, lovasz_weight=0.0)(probs, labels)
+    assert val(ce_only["lovasz"]) == 0.0
+    assert val(ce_only["loss"]) == pytest.approx(val(base["ce"]) / 10.0, rel=1e-12)
+    uniform = OccupancyLoss(class_weights=[1.0] * 18)(probs, labels)
+    keep = labels != 0
+    p = probs.detach()[keep]
+    y = labels[keep]
+    expected = -torch.log(p.gather(1, y[:, None]).clamp(1e-6, 1 - 1e-6)).mean()
+    assert val(uniform["ce"]) == pytest.approx(10.0 * float(expected), rel=1e-12)
+    assert OccupancyLoss().class_weights.sum().item() == pytest.approx(18.0, abs=1e-3)
+
+
+def test_all_noise_gives_attached_zero():
+    probs = torch.softmax(torch.randn(1, 2, 2, 2, 18), -1).requires_grad_()
+    out = OccupancyLoss()(probs, torch.zeros(1, 2, 2, 2, dtype=torch.long))
+    assert float(out["loss"].detach()) == 0.0
+    out["loss"].backward()
+    assert probs.grad is not None and torch.isfinite(probs.grad).all()
+
+
+def test_bad_input_raises():
+    probs, labels = sample()
+    with pytest.raises(ContractError, match="must agree"):
+        OccupancyLoss()(probs, labels[:1])
+    with pytest.raises(ContractError, match="labels must lie"):
+        OccupancyLoss()(probs, labels.clamp(max=17) + 1)
+    with pytest.raises(ContractError, match="one weight per class"):
+        OccupancyLoss(class_weights=[1.0] * 17)(probs, labels)
+    with pytest.raises(ContractError, match="positive"):
+        OccupancyLoss(class_weights=[-1.0] * 18)
+    with pytest.raises(ContractError, match="ce_weight"):
+        OccupancyLoss(ce_weight=-1.0)

@@ -1,0 +1,238 @@
+"""Gaussian-to-voxel splatting: equality with a naive dense reference, gradients, bad input, both backends."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import warnings
+
+import pytest
+import torch
+
+from vg3s.interfaces import ContractError, GaussianSet, VoxelGrid
+from vg3s.occupancy import splatting
+from vg3s.occupancy.splatting import splat_occupancy
+
+GRID = VoxelGrid((-3.0, -3.0, -1.0, 3.0, 3.0, 1.0), 0.5)  # 12 x 12 x 4
+BACKENDS = ["compiled", "torch"]
+
+
+def rodrigues(q: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices of quaternions (w, x, y, z) via axis-angle (independent of the package's formula)."""
+    q = q / q.norm(dim=-1, keepdim=True)
+    w, v = q[..., :1], q[..., 1:]
+    s = v.norm(dim=-1, keepdim=True)
+    angle = 2 * torch.atan2(s, w)
+    axis = v / s.clamp(min=1e-30)
+    kx, ky, kz = axis.unbind(-1)
+    zero = torch.zeros_like(kx)
+    k = torch.stack([zero, -kz, ky, kz, zero, -kx, -ky, kx, zero], -1).unflatten(-1, (3, 3))
+    eye = torch.eye(3, dtype=q.dtype).expand_as(k)
+    return eye + torch.sin(angle)[..., None] * k + (1 - torch.cos(angle))[..., None] * (k @ k)
+
+
+def naive_splat_reference(g: GaussianSet, grid: VoxelGrid, k: float = 4.0) -> torch.Tensor:
+    """Every Gaussian against every voxel centre, masked to its cube; plain autograd. ``[B, X, Y, Z, C + 1]``."""
+    centres = grid.centers().to(g.means.dtype).reshape(-1, 3)                     # [V, 3]
+    vidx = torch.stack(torch.meshgrid(*[torch.arange(n) for n in grid.shape], indexing="ij"), -1).reshape(-1, 3)
+    lower = torch.tensor(grid.lower, dtype=g.means.dtype)
+    outs = []
+    for b in range(g.means.shape[0]):
+        m, s = g.means[b], g.scales[b]
+        rot = rodrigues(g.rotations[b])
+        sigma = rot.transpose(-1, -2) @ torch.diag_embed(s ** 2) @ rot           # R^T S^2 R
+        cinv = torch.linalg.inv(sigma)
+        d = m[:, None, :] - centres[None]                                        # [J, V, 3]
+        e = torch.exp(-0.5 * torch.einsum("jvi,jik,jvk->jv", d, cinv, d))
+        mint = torch.floor((m.detach() - lower) / grid.voxel_size).long()
+        r = torch.ceil(s.detach().max(-1).values * k / grid.voxel_size).clamp(min=1).long()
+        inside = ((vidx[None] - mint[:, None]).abs().max(-1).values <= r[:, None])
+        e = e * inside
+        p = (2 * math.pi) ** -1.5 * torch.linalg.det(cinv).sqrt()[:, None] * e * g.opacities[b][:, None]
+        c = torch.softmax(g.semantics[b], -1)
+        alpha = 1 - torch.prod(1 - e, dim=0)
+        psum = p.sum(0)
+        n_ch = c.shape[1]
+        mix = torch.where(psum[:, None] > 1e-9, (p.T @ c) / psum.clamp(min=1e-30)[:, None], 1.0 / n_ch)
+        outs.append(torch.cat([mix * alpha[:, None], 1 - alpha[:, None]], -1).view(*grid.shape, n_ch + 1))
+    return torch.stack(outs)
+
+
+def random_gaussians(b: int = 2, j: int = 40, seed: int = 0, dtype=torch.float32) -> GaussianSet:
+    """Rotated, anisotropic Gaussians; some cross the border, some sit outside the grid (a few far away)."""
+    g = torch.Generator().manual_seed(seed)
+    lo, hi = torch.tensor(GRID.pc_range[:3]), torch.tensor(GRID.pc_range[3:])
+    span = hi - lo
+    means = lo - 0.3 * span + torch.rand(b, j, 3, generator=g) * 1.6 * span   # ~40% outside the box
+    means[:, :2] = torch.tensor([40.0, -40.0, 0.0])                            # far outside: contribute nothing
+    means[:, 2] = torch.tensor([3.1, 0.0, 0.2])                                # just outside, cube reaches in
+    scales = 0.05 + torch.rand(b, j, 3, generator=g) * torch.tensor([0.6, 0.3, 0.2])
+    scales[:, 3] = torch.tensor([0.02, 0.02, 0.02])                           # radius clamps to 1
+    rotations = torch.randn(b, j, 4, generator=g)
+    opacities = torch.rand(b, j, generator=g)
+    semantics = 2 * torch.randn(b, j, 17, generator=g)
+    return GaussianSet(*[t.to(dtype) for t in (means, scales, rotations, opacities, semantics)])
+
+
+def with_grad(g: GaussianSet) -> tuple[GaussianSet, list[torch.Tensor]]:
+    leaves = [t.detach().clone().requires_grad_() for t in (g.means, g.scales, g.rotations, g.opacities, g.semantics)]
+    return GaussianSet(*leaves), leaves
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _kernel_built():
+    if not splatting.kernel_available():
+        pytest.fail("the compiled splatting kernel did not build on this machine (a C++ compiler is required "
+                    "for the compiled backend)")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_matches_naive_reference_values_and_gradients(backend):
+    gs = random_gaussians()
+    g1, l1 = with_grad(gs)
+    g2, l2 = with_grad(gs)
+    out = splat_occupancy(g1, GRID, backend=backend)
+    ref = naive_splat_reference(g2, GRID)
+    assert out.shape == (2, *GRID.shape, 18) and out.dtype == torch.float32
+    assert (out - ref).abs().max().item() <= 1e-5
+    assert torch.allclose(out.sum(-1), torch.ones(()), atol=1e-5)  # a distribution over 18 labels
+    w = torch.randn(out.shape, generator=torch.Generator().manual_seed(1))
+    (out * w).sum().backward()
+    (ref * w).sum().backward()
+    for name, a, b in zip(("means", "scales", "rotations", "opacities", "semantics"), l1, l2):
+        assert torch.allclose(a.grad, b.grad, rtol=1e-3, atol=1e-4 * b.grad.abs().max()), name
+
+
+def test_backends_agree_and_outside_gaussians_do_nothing():
+    gs = random_gaussians(b=1, j=30, seed=3)
+    a = splat_occupancy(gs, GRID, backend="compiled")
+    b = splat_occupancy(gs, GRID, backend="torch")
+    assert (a - b).abs().max().item() <= 1e-6
+    # the two far-away Gaussians (index 0 and 1) change nothing, and get no gradient
+    keep = torch.arange(2, 30)
+    sub = GaussianSet(gs.means[:, keep], gs.scales[:, keep], gs.rotations[:, keep], gs.opacities[:, keep],
+                      gs.semantics[:, keep])
+    assert torch.equal(splat_occupancy(sub, GRID, backend="compiled"), a)
+    g, leaves = with_grad(gs)
+    splat_occupancy(g, GRID, backend="compiled")[..., :17].sum().backward()
+    assert all(float(t.grad[:, :2].abs().max()) == 0.0 for t in leaves)
+    assert float(leaves[0].grad[:, 2].abs().max()) > 0  # the just-outside one reaches in
+
+
+def test_batch_equals_per_sample():
+    gs = random_gaussians(b=3, j=20, seed=5)
+    out = splat_occupancy(gs, GRID)
+    for i in range(3):
+        one = GaussianSet(*[t[i:i + 1] for t in (gs.means, gs.scales, gs.rotations, gs.opacities, gs.semantics)])
+        assert torch.equal(splat_occupancy(one, GRID)[0], out[i])
+
+
+def test_compiled_forward_is_identical_for_any_thread_count():
+    gs = random_gaussians(b=1, j=60, seed=7)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = splat_occupancy(gs, GRID, backend="compiled")
+        torch.set_num_threads(2)
+        two = splat_occupancy(gs, GRID, backend="compiled")
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(one, two)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_gradcheck_float64(backend):
+    # means kept 0.1-0.4 voxels inside a voxel so finite differences never move a cube
+    g = torch.Generator().manual_seed(11)
+    grid = VoxelGrid((-1.0, -1.0, -0.5, 1.0, 1.0, 1.0), 0.5)  # 4 x 4 x 3
+    idx = torch.tensor([[[1, 1, 0], [2, 3, 1], [0, 2, 2]]], dtype=torch.float64)
+    means = (idx + 0.1 + 0.3 * torch.rand(1, 3, 3, generator=g, dtype=torch.float64)) * 0.5 + torch.tensor(
+        grid.lower, dtype=torch.float64)
+    scales = 0.2 + 0.3 * torch.rand(1, 3, 3, generator=g, dtype=torch.float64)
+    leaves = [t.requires_grad_() for t in (
+        means, scales, torch.randn(1, 3, 4, generator=g, dtype=torch.float64),
+        0.2 + 0.6 * torch.rand(1, 3, generator=g, dtype=torch.float64),
+        torch.randn(1, 3, 17, generator=g, dtype=torch.float64))]
+
+    def fn(*ts):
+        return splat_occupancy(GaussianSet(*ts), grid, scale_multiplier=2.0, backend=backend)
+
+    assert fn(*leaves).dtype == torch.float64
+    assert torch.autograd.gradcheck(fn, leaves, eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_negligible_probability_gives_uniform_semantics_without_gradient(backend):
+    # one Gaussian with opacity 1e-12: E is large at its centre but sum p <= 1e-9 -> [1/17] * 17 * alpha
+    grid = VoxelGrid((0.0, 0.0, 0.0, 1.5, 1.5, 1.5), 0.5)
+    g, leaves = with_grad(GaussianSet(torch.tensor([[[0.75, 0.75, 0.75]]]), torch.full((1, 1, 3), 0.3),
+                                      torch.tensor([[[1.0, 0.0, 0.0, 0.0]]]), torch.tensor([[1e-12]]),
+                                      torch.randn(1, 1, 17)))
+    out = splat_occupancy(g, grid, backend=backend)
+    alpha = 1 - out[..., 17]
+    assert float(alpha[0, 1, 1, 1].detach()) == pytest.approx(1.0)
+    assert torch.allclose(out[..., :17], (alpha / 17)[..., None].expand(-1, -1, -1, -1, 17), atol=1e-7)
+    out[..., :17].sum().backward()
+    assert float(leaves[4].grad.abs().max()) == 0.0
+
+
+@pytest.mark.parametrize("field, fix", [("means", "nan"), ("scales", "inf"), ("rotations", "nan"),
+                                        ("opacities", "inf"), ("semantics", "nan")])
+def test_non_finite_input_raises(field, fix):
+    gs = random_gaussians(b=1, j=5)
+    getattr(gs, field).view(-1)[0] = float(fix)
+    with pytest.raises(ContractError, match=f"GaussianSet.{field}"):
+        splat_occupancy(gs, GRID)
+
+
+def test_bad_arguments_raise():
+    gs = random_gaussians(b=1, j=5)
+    gs.scales[0, 0, 0] = 0.0
+    with pytest.raises(ContractError, match="scales must be > 0"):
+        splat_occupancy(gs, GRID)
+    gs = random_gaussians(b=1, j=5)
+    with pytest.raises(ContractError, match="scale_multiplier"):
+        splat_occupancy(gs, GRID, scale_multiplier=0.0)
+    with pytest.raises(ContractError, match="backend"):
+        splat_occupancy(gs, GRID, backend="cuda")
+
+
+def test_missing_compiler_falls_back_with_one_warning(monkeypatch):
+    monkeypatch.setattr(splatting, "_KERNEL", splatting._KernelState())
+    monkeypatch.setenv("CXX", "/nonexistent/c++")
+    monkeypatch.setenv("VG3S_CACHE_DIR", "/nonexistent-dir")
+    gs = random_gaussians(b=1, j=10, seed=2)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        a = splat_occupancy(gs, GRID)
+        b = splat_occupancy(gs, GRID)
+    assert len([w for w in caught if "pure-PyTorch" in str(w.message)]) == 1
+    assert torch.equal(a, b)
+    assert torch.equal(a, splat_occupancy(gs, GRID, backend="torch"))
+    with pytest.raises(ContractError, match="could not be built"):
+        splat_occupancy(gs, GRID, backend="compiled")
+
+
+def test_concurrent_builds_share_one_cached_library(tmp_path):
+    code = "from vg3s.occupancy.splatting import kernel_available; assert kernel_available()"
+    env = {**os.environ, "VG3S_CACHE_DIR": str(tmp_path)}
+    procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stderr=subprocess.PIPE) for _ in range(2)]
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err.decode()
+    files = sorted(f.name for f in (tmp_path / "kernels").iterdir())
+    assert len(files) == 1 and files[0].startswith("splat_cpu_") and files[0].endswith(".so")
+
+
+def test_autocast_and_empty_sets():
+    gs = random_gaussians(b=1, j=12, seed=9)
+    plain = splat_occupancy(gs, GRID)
+    with torch.autocast("cpu", torch.bfloat16):
+        assert torch.equal(splat_occupancy(gs, GRID), plain)
+    for backend in BACKENDS:
+        none = GaussianSet(torch.zeros(1, 0, 3), torch.ones(1, 0, 3), torch.ones(1, 0, 4), torch.ones(1, 0),
+                           torch.zeros(1, 0, 17))
+        out = splat_occupancy(none, GRID, backend=backend)
+        assert torch.equal(out[..., 17], torch.ones(1, *GRID.shape)) and float(out[..., :17].abs().max()) == 0
