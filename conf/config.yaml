@@ -1,7 +1,7 @@
 # vg3s app config. Choose a VFM and an adapter on the command line:
 #   python -m vg3s +vfm=vggt +adapter=hgfa            (demo scale, synthetic data)
 #   python -m vg3s +vfm=dvgt +adapter=hgfa scale=paper (paper scale, nuScenes)
-# `python -m vg3s plugins` lists every installed VFM / adapter.
+# `python -m vg3s plugins` lists every installed VFM / adapter. docs/engine.md explains every key.
 defaults:
   - _self_
   - decoder: gaussianformer2
@@ -11,34 +11,44 @@ defaults:
 task: train            # train | eval | predict
 seed: 0
 device: auto           # auto | cpu | cuda | cuda:N
-ckpt: null             # checkpoint to evaluate / predict with (task=eval|predict)
-resume: null           # checkpoint (or run dir) to continue training from
+ckpt: null             # checkpoint file or training run dir to evaluate / predict with (task=eval|predict)
+resume: null           # checkpoint file or run dir to continue training from
+run_dir: null          # null: Hydra's output directory (hydra.run.dir)
 
 model:
-  dim: 128             # D: adapter output / decoder width
+  dim: ${decoder.dim}  # D: adapter output width = decoder width (paper 128)
   splat:
-    scale_multiplier: 4.0
-  loss:
+    scale_multiplier: 4.0   # k: cube of ceil(k max(s) / voxel) voxels per Gaussian (reference)
+  loss:                # reference GaussianFormer-2 OccupancyLoss; the depth loss weight is decoder.depth_loss_weight
     ce_weight: 10.0
     lovasz_weight: 1.0
-    depth_weight: 1.0  # pixel depth-distribution loss of the lifter (reference MultiLoss)
 
 train:
-  epochs: 20
-  max_steps: null      # overrides epochs when set
-  batch_size: 1
-  lr: 2.0e-4
+  epochs: 20           # reference GaussianFormer-2 schedule
+  max_steps: null      # total optimizer steps; overrides epochs when set
+  stop_after: null     # stop (checkpoint + status "interrupted") after this step, as SIGINT/SIGTERM would
+  batch_size: 1        # per process
+  lr: 2.0e-4           # peak lr (paper)
+  vfm_lr_mult: 0.1     # lr factor of a trainable VFM (reference: ResNet backbone x 0.1); frozen VFMs are never trained
   weight_decay: 0.01
-  warmup_iters: 500
+  warmup_iters: 500    # linear warm-up (paper), then cosine per iteration
   warmup_start_lr: 1.0e-6
-  min_lr_ratio: 0.1
-  grad_clip: 35.0
-  precision: fp32      # fp32 | bf16 (autocast for the trainable parts)
-  nan_policy: stop     # stop | skip
-  log_every: 10
+  min_lr_ratio: 0.1    # cosine ends at min_lr_ratio * lr (reference timm CosineLRScheduler lr_min)
+  grad_clip: 35.0      # max gradient norm (reference); null disables clipping
+  precision: fp32      # fp32 | bf16 (autocast of the VFM-adapter-decoder forward)
+  nan_policy: stop     # stop: checkpoint the last good weights and fail; skip: drop the update, count it
+  log_every: 10        # steps between curve points / log lines
   eval_every: null     # steps; null = at the end of every epoch
   ckpt_every: null     # steps; null = at the end of every epoch
-  num_workers: 0
+  tensorboard: true    # also write TensorBoard events when the tensorboard package is installed
+
+eval:
+  batch_size: 1
+  baselines: true      # also score the all-empty and the per-voxel most-frequent-label predictors
+
+predict:
+  num_samples: 4       # first N validation samples; null = all
+  pictures: true
 
 hydra:
   run:
@@ -47,4 +57,5 @@ hydra:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
     subdir: ${hydra.job.num}
   job:
+    name: vg3s         # Hydra's log file is <run dir>/vg3s.log
     chdir: false

@@ -1,15 +1,21 @@
 # @package _global_
-# Demo scale: small VFM variants, fewer Gaussians, a coarser grid, small images and the
-# built-in synthetic dataset; trains and evaluates end to end on a 2-core CPU in minutes.
-# Plugin-level demo values (e.g. vfm.variant=tiny) come from each plugin's `scales["demo"]`.
+# Demo scale: small VFM variants, fewer Gaussians, a near-field grid, small images and the built-in
+# synthetic dataset; trains and evaluates end to end on a 2-core CPU in about 10 minutes, data
+# generation included. Plugin-level demo values (vfm.variant=tiny, decoder.num_gaussians=1600, narrow
+# HGFA widths) come from each config class's `scales["demo"]`; this file sets the app-level ones.
 scale:
   name: demo
 data:
   image_size: [112, 224]
   grid:
+    # 48 x 48 x 8 voxels of 1 m around the ego car: the part of the scene the 112 x 224 cameras resolve
+    # (the synthetic generator needs at least +-18 m); the paper's range is +-50 m at 0.5 m
+    pc_range: [-24.0, -24.0, -5.0, 24.0, 24.0, 3.0]
     voxel_size: 1.0
 train:
-  epochs: 4
-  warmup_iters: 20
-  lr: 1.0e-3
-  log_every: 5
+  epochs: 10           # 48 training scenes -> 480 steps
+  lr: 2.0e-3           # a short run: higher peak than the paper's 2e-4, same warm-up + cosine shape
+  warmup_iters: 30
+  eval_every: 96       # every 2 epochs (and at the end)
+  ckpt_every: 96
+  log_every: 10

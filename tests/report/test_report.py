@@ -30,17 +30,17 @@ def _job(sweep: Path, num: int, adapter: str, metrics: dict | None, report_row: 
 
 def _ok(iou: float, miou: float, row: str) -> dict:
     return {"status": "ok", "sc_iou": iou, "ssc_miou": miou, "scale": "demo",
-            "per_class_iou": {c: 10.0 for c in CLASS_NAMES}, "report": {"table": "table4", "row": row}}
+            "per_class_iou": {c: 0.1 for c in CLASS_NAMES}, "report": {"table": "table4", "row": row}}
 
 
 @pytest.fixture
 def sweep(tmp_path):
-    _job(tmp_path, 0, "hgfa", _ok(40.0, 20.0, "hgfa"))
+    _job(tmp_path, 0, "hgfa", _ok(0.40, 0.20, "hgfa"))
     _job(tmp_path, 1, "hgfa_no_gatf", {"status": "failed", "error": "RuntimeError: boom", "scale": "demo",
                                        "report": {"table": "table4", "row": "hgfa_no_gatf"}})
     _job(tmp_path, 2, "hgfa_no_tatr", None)  # killed before writing metrics: row from the saved Hydra config
     # hgfa_no_lsfp never launched (partial sweep); a second seed of hgfa
-    _job(tmp_path, 3, "hgfa", _ok(30.0, 10.0, "hgfa"))
+    _job(tmp_path, 3, "hgfa", _ok(0.30, 0.10, "hgfa"))
     return tmp_path
 
 
@@ -72,7 +72,7 @@ def test_written_tables(sweep):
 
 
 def test_table1_has_per_class_columns_and_paper_row(tmp_path):
-    _job(tmp_path, 0, "hgfa", {**_ok(50.0, 25.0, "dvgt"), "report": {"table": "table1", "row": "dvgt"}})
+    _job(tmp_path, 0, "hgfa", {**_ok(0.5, 0.25, "dvgt"), "report": {"table": "table1", "row": "dvgt"}})
     md = write_report(tmp_path, collect(tmp_path))["md"].read_text()
     header = md.splitlines()[4]
     assert all(c in header for c in CLASS_NAMES)

@@ -11,7 +11,7 @@ from vg3s.vfm import dinov2, dinov3, dvgt, vggt
 from vg3s.vfm.checkpoint import RandomInitWarning
 
 SIZES = {  # small variants: (width d, depth N)
-    "vggt": (128, 8), "dggt": (128, 8), "dvgt": (128, 8), "dinov2": (128, 8), "dinov3": (128, 8),
+    "vggt": (128, 12), "dggt": (128, 12), "dvgt": (128, 12), "dinov2": (128, 12), "dinov3": (128, 12),
 }
 
 

@@ -1,16 +1,36 @@
-"""The Hydra task: ``python -m vg3s +vfm=NAME +adapter=NAME``."""
+"""The Hydra task: ``python -m vg3s +vfm=NAME +adapter=NAME [task=train|eval|predict] [key=value ...]``.
+
+Every task writes into one run directory (Hydra's output directory, or ``run_dir=...``):
+
+* ``config.yaml``: the resolved config; ``vg3s.log``: the log;
+* ``metrics.json``: status (``ok`` / ``interrupted`` / ``failed`` with the error), SC IoU, SSC mIoU and
+  per-class IoU (fractions), trivial-predictor baselines, parameter counts, timings; written in a
+  ``finally`` block, so a failed job leaves its status too;
+* train: ``checkpoints/last.pt`` and ``curves.csv``; eval: ``table.md``; predict: ``predictions/`` and
+  ``pictures/``.
+
+Under ``torchrun`` rank 0 chooses the run directory and broadcasts it; only rank 0 writes.
+"""
 
 from __future__ import annotations
 
 import logging
+import random
+import resource
+import shutil
+import time
+from pathlib import Path
+from typing import Any
 
+import numpy as np
+import torch
 from omegaconf import DictConfig, OmegaConf
 
 from vg3s.registry import GROUPS, list_plugins
 
 log = logging.getLogger("vg3s")
 
-__all__ = ["run", "missing_selection_message"]
+__all__ = ["run", "run_task", "missing_selection_message", "resolve_run_dir", "seed_everything"]
 
 
 def missing_selection_message(cfg: DictConfig) -> str | None:
@@ -28,15 +48,116 @@ def missing_selection_message(cfg: DictConfig) -> str | None:
 
 
 def run(cfg: DictConfig) -> float | None:
-    """Entry point of the Hydra app."""
+    """Entry point of the Hydra app; returns the SSC mIoU (for sweepers) or ``None``."""
     msg = missing_selection_message(cfg)
     if msg is not None:
         print(msg)
         return None
-    from vg3s.engine.build import build_adapter, build_vfm
+    return run_task(cfg)
 
-    vfm = build_vfm(cfg.vfm)
-    spec = vfm.spec(tuple(cfg.data.image_size))
-    adapter = build_adapter(cfg.adapter, spec, cfg.model.dim)
-    log.info("built %s (%d layers) -> %s", type(vfm).__name__, spec.num_layers, type(adapter).__name__)
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _hydra_dir() -> Path | None:
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return None
+    hc = HydraConfig.get()
+    out = OmegaConf.select(hc, "runtime.output_dir", default=None)
+    return Path(out) if out else Path(hc.run.dir)
+
+
+def _in_multirun() -> bool:
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    return HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+
+
+def resolve_run_dir(cfg: DictConfig, dist) -> Path:
+    """``run_dir`` if set, else Hydra's output directory; under DDP every rank gets rank 0's choice.
+
+    Each ``torchrun`` process composes its own config, so Hydra gives each a different timestamped
+    directory; the non-zero ranks delete theirs when it holds nothing but Hydra's bookkeeping.
+    """
+    from vg3s.engine.distributed import broadcast_object
+
+    own = Path(cfg.run_dir) if cfg.get("run_dir") else _hydra_dir()
+    own = own or Path("outputs") / time.strftime("%Y-%m-%d/%H-%M-%S")
+    chosen = Path(broadcast_object(str(own.resolve())))
+    if not dist.is_main and own.resolve() != chosen and own.is_dir():
+        leftovers = [p for p in own.iterdir() if p.name != ".hydra" and p.suffix != ".log"]
+        if not leftovers:
+            shutil.rmtree(own, ignore_errors=True)
+    if dist.is_main:
+        chosen.mkdir(parents=True, exist_ok=True)
+    return chosen
+
+
+def _peak_rss_gib() -> float:
+    kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # Linux: KiB
+    return kib / 2**20
+
+
+def run_task(cfg: DictConfig) -> float | None:
+    """Run ``cfg.task`` with a ``metrics.json`` record that is written whatever happens."""
+    from vg3s.engine.build import resolved_yaml
+    from vg3s.engine.distributed import init_distributed, shutdown_distributed
+    from vg3s.engine.outputs import attach_log_file, write_json
+    from vg3s.engine.tasks import TASKS
+    from vg3s.fileio import atomic_write_text
+
+    task = str(cfg.task)
+    if task not in TASKS:
+        raise ValueError(f"task must be one of {', '.join(TASKS)}, got {task!r}")
+    t0 = time.perf_counter()
+    dist, device = init_distributed(str(cfg.device))
+    record: dict[str, Any] = {"status": "running", "error": None, "task": task,
+                              "vfm": _choice(cfg, "vfm"), "adapter": _choice(cfg, "adapter"),
+                              "scale": OmegaConf.select(cfg, "scale.name", default=None),
+                              "report": OmegaConf.to_container(cfg.report, resolve=True) if "report" in cfg else None,
+                              "world_size": dist.world_size, "device": str(device), "timings": {}}
+    handler = None
+    run_dir = None
+    try:
+        run_dir = resolve_run_dir(cfg, dist)
+        if dist.is_main:
+            handler = attach_log_file(run_dir, log)
+            atomic_write_text(run_dir / "config.yaml", resolved_yaml(cfg))
+        log.info("task=%s run dir %s (world size %d, %s)", task, run_dir, dist.world_size, device)
+        seed_everything(int(cfg.seed))
+        record.update(TASKS[task](cfg, run_dir, dist, device, record))
+        if record["status"] == "running":
+            record["status"] = "ok"
+    except BaseException as e:
+        record["status"] = "failed"
+        record["error"] = f"{type(e).__name__}: {e}"
+        log.error("task %s failed: %s", task, record["error"])
+        if not _in_multirun() or not isinstance(e, Exception):
+            raise
+    finally:
+        record["timings"]["total_s"] = time.perf_counter() - t0
+        record["timings"]["peak_rss_gib"] = _peak_rss_gib()
+        if device.type == "cuda":
+            record["timings"]["peak_cuda_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
+        if dist.is_main and run_dir is not None:
+            write_json(run_dir / "metrics.json", record)
+        if handler is not None:
+            log.removeHandler(handler)
+            handler.close()
+        shutdown_distributed()
+    return record.get("ssc_miou")
+
+
+def _choice(cfg: DictConfig, group: str) -> str | None:
+    from hydra.core.hydra_config import HydraConfig
+
+    if HydraConfig.initialized():
+        return OmegaConf.select(HydraConfig.get(), f"runtime.choices.{group}", default=None)
     return None
+

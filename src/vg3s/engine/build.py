@@ -12,7 +12,7 @@ from omegaconf import DictConfig, OmegaConf
 from vg3s.interfaces import VFM, Adapter, ContractError, FeaturePyramid, VFMSpec, VFMTokens, VoxelGrid
 
 __all__ = ["build_vfm", "build_adapter", "build_grid", "resolve_image_size", "pyramid_levels", "build_model",
-           "build_datasets", "config_diff", "MODEL_KEYS"]
+           "build_datasets", "config_diff", "resolved_yaml", "MODEL_KEYS"]
 
 #: config nodes that determine the checkpoint's tensors (compared when a checkpoint does not fit)
 MODEL_KEYS = ("vfm", "adapter", "decoder", "model", "data.grid", "data.image_size")
@@ -104,6 +104,12 @@ def build_datasets(cfg: DictConfig, image_size: tuple[int, int], num_frames: int
     t0 = time.perf_counter()
     train_ds, val_ds = _build(cfg.data, image_size, num_frames, int(cfg.seed))
     return train_ds, val_ds, time.perf_counter() - t0
+
+
+def resolved_yaml(cfg: DictConfig) -> str:
+    """The resolved config as YAML, without the ``hydra`` node that ``compose(return_hydra_config=True)`` adds."""
+    node = OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"]) if "hydra" in cfg else cfg
+    return OmegaConf.to_yaml(node, resolve=True)
 
 
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:

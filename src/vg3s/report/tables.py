@@ -40,6 +40,11 @@ class TableRow:
     paper_per_class: tuple[float, ...] | None = None
 
 
+def _pct(x: float) -> float:
+    """``metrics.json`` holds fractions in [0, 1]; tables show percentages like the paper."""
+    return 100.0 * float(x)
+
+
 def _per_class(metrics: dict) -> list[float] | None:
     pc = metrics.get("per_class_iou")
     if isinstance(pc, dict):
@@ -59,11 +64,11 @@ def build_rows(results: list[JobResult], table: PaperTable) -> list[TableRow]:
         key = job.row or f"job {job.num}"
         row = rows.setdefault(key, TableRow(key, key, "missing"))
         if job.status == "ok" and "sc_iou" in job.metrics:
-            row.iou.append(float(job.metrics["sc_iou"]))  # metrics.json holds percent, like the paper
-            row.miou.append(float(job.metrics["ssc_miou"]))
+            row.iou.append(_pct(job.metrics["sc_iou"]))
+            row.miou.append(_pct(job.metrics["ssc_miou"]))
             pc = _per_class(job.metrics)
             if pc is not None:
-                row.per_class.append([float(v) for v in pc])
+                row.per_class.append([_pct(v) for v in pc])
             row.n += 1
         else:
             row.errors.append(f"job {job.num}: {job.status}" + (f" ({job.error})" if job.error else ""))

@@ -40,8 +40,8 @@ def dggt_tiny(**kw: Any) -> DGGT:
 
 
 def dggt_small(**kw: Any) -> DGGT:
-    """CPU test size: the VGGT ``small`` architecture (width 128, N = 8) under DGGT's checkpoint layout."""
-    return vggt_model(DGGT, "small", 128, 8, 4, img_size=224, **kw)
+    """CPU test size: the VGGT ``small`` architecture (width 128, N = 12) under DGGT's checkpoint layout."""
+    return vggt_model(DGGT, "small", 128, 12, 4, img_size=224, **kw)
 
 
 def dggt_base(**kw: Any) -> DGGT:

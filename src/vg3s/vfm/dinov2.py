@@ -119,8 +119,8 @@ def dinov2_tiny(**kw: Any) -> DINOv2:
 
 
 def dinov2_small(**kw: Any) -> DINOv2:
-    """CPU test size: width 128, 8 blocks, 4 heads, 4 registers, pos_embed for 224 px (~1.7M parameters)."""
-    return dinov2("small", 128, 8, 4, registers=4, img_size=224, **kw)
+    """CPU test size: width 128, 12 blocks (N = 12), 4 heads, 4 registers, 224-px pos_embed (~2.5M parameters)."""
+    return dinov2("small", 128, 12, 4, registers=4, img_size=224, **kw)
 
 
 def dinov2_vits14(**kw: Any) -> DINOv2:

@@ -89,8 +89,8 @@ def dinov3_tiny(**kw: Any) -> DINOv3:
 
 
 def dinov3_small(**kw: Any) -> DINOv3:
-    """CPU test size: width 128, 8 blocks, 4 heads, 4 storage tokens (~1.6M parameters)."""
-    return dinov3("small", 128, 8, 4, **kw)
+    """CPU test size: width 128, 12 blocks (N = 12), 4 heads, 4 storage tokens (~2.4M parameters)."""
+    return dinov3("small", 128, 12, 4, **kw)
 
 
 def dinov3_vits16(**kw: Any) -> DINOv3:

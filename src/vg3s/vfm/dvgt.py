@@ -100,8 +100,8 @@ def dvgt_tiny(**kw: Any) -> DVGT:
 
 
 def dvgt_small(**kw: Any) -> DVGT:
-    """CPU test size: width 128, 4 heads, 8 DINOv3 + 8 x 3 AA blocks (N = 8; ~6.4M parameters)."""
-    return dvgt_model("small", 128, 8, 4, **kw)
+    """CPU test size: width 128, 4 heads, 12 DINOv3 + 12 x 3 AA blocks (N = 12; ~9.6M parameters)."""
+    return dvgt_model("small", 128, 12, 4, **kw)
 
 
 def dvgt_1(**kw: Any) -> DVGT:

@@ -93,8 +93,8 @@ def vggt_tiny(**kw: Any) -> VGGT:
 
 
 def vggt_small(**kw: Any) -> VGGT:
-    """CPU test size: width 128, 4 heads, 8 DINO + 8 x 2 AA blocks (N = 8; ~4.8M parameters)."""
-    return vggt_model(VGGT, "small", 128, 8, 4, img_size=224, **kw)
+    """CPU test size: width 128, 4 heads, 12 DINO + 12 x 2 AA blocks (N = 12; ~7.3M parameters)."""
+    return vggt_model(VGGT, "small", 128, 12, 4, img_size=224, **kw)
 
 
 def vggt_1b(**kw: Any) -> VGGT:

@@ -1,0 +1,194 @@
+"""Training-step benchmark of the engine (figures go to the ``## Engine`` section of RESULTS.md).
+
+* ``--demo``: the demo configuration (``scale=demo``) of every built-in VFM with its adapter; per VFM, in a
+  fresh subprocess (so its peak RSS is its own): median seconds per full training step
+  (``Trainer.train_step``: forward, loss, backward, clipping, AdamW, schedule) in fp32 and with
+  ``train.precision=bf16`` (the simple reference the ratio is measured against is the fp32 step), and
+  the process's peak resident memory.
+* ``--paper``: one paper-scale training step on one sample (6 cameras at 294 x 518): frozen VGGT-1B
+  forward in bf16, HGFA at the paper's widths, the decoder with J = 25,600 Gaussians, splatting into
+  200 x 200 x 16, loss, backward and the AdamW step, with the time split by stage; targets <= 30 s and
+  peak memory <= 16 GiB on 2 CPU cores. The VGGT weights are random (the official checkpoint is not
+  downloadable here); the cost does not depend on their values.
+
+Run: ``.venv/bin/python benchmarks/bench_train.py [--demo] [--paper] [--threads 2] [--steps 5]``.
+Times are wall-clock (``time.perf_counter``) and process CPU (``time.process_time``); on a shared machine
+the CPU time is the steadier figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+DEMO_PAIRS = (("vggt", "hgfa"), ("dggt", "hgfa"), ("dvgt", "hgfa"), ("dinov2", "hgfa"), ("dinov3", "hgfa"),
+              ("resnet101", "fpn"))
+
+
+def current_rss_gib() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * resource.getpagesize() / 2**30
+
+
+def peak_rss_gib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # Linux: KiB
+
+
+def _trainer(overrides: list[str], run_dir: Path):
+    import torch
+
+    from vg3s.engine.distributed import DistInfo
+    from vg3s.engine.tasks import setup_pipeline
+    from vg3s.engine.trainer import Trainer
+    from vg3s.registry.hydra import compose
+
+    cfg = compose([*overrides, f"run_dir={run_dir}"])
+    pipe = setup_pipeline(cfg, DistInfo(), torch.device("cpu"))
+    return cfg, pipe, Trainer(cfg, pipe.model, pipe.train_ds, run_dir, DistInfo(), torch.device("cpu"))
+
+
+def one_demo(vfm: str, adapter: str, steps: int, run_dir: Path) -> dict:
+    """Median wall / CPU seconds per training step (fp32 and bf16) of the demo pipeline; peak RSS."""
+    from vg3s.data import collate_batch
+
+    out: dict = {"vfm": vfm, "adapter": adapter}
+    for precision in ("fp32", "bf16"):
+        cfg, pipe, trainer = _trainer([f"+vfm={vfm}", f"+adapter={adapter}", f"train.precision={precision}"],
+                                      run_dir)
+        batch = collate_batch([pipe.train_ds[0]])
+        trainer.train_step(batch)  # warm-up: lazy init, kernel build
+        wall, cpu = [], []
+        for _ in range(steps):
+            t, c = time.perf_counter(), time.process_time()
+            trainer.train_step(batch)
+            wall.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c)
+        out[precision] = {"wall_s": statistics.median(wall), "cpu_s": statistics.median(cpu)}
+        out["params"] = sum(p.numel() for p in pipe.model.parameters() if p.requires_grad)
+    out["peak_rss_gib"] = peak_rss_gib()
+    return out
+
+
+def run_demo(args: argparse.Namespace) -> None:
+    rows = []
+    for vfm, adapter in DEMO_PAIRS:
+        proc = subprocess.run([sys.executable, __file__, "--one", vfm, adapter, "--steps", str(args.steps),
+                               "--threads", str(args.threads)], capture_output=True, text=True)
+        line = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+        if proc.returncode or not line:
+            print(f"{vfm} + {adapter}: FAILED\n{proc.stderr[-2000:]}")
+            continue
+        rows.append(json.loads(line[-1]))
+    print(f"\ndemo scale, {args.threads} thread(s), median of {args.steps} steps, 1 sample x 6 cameras")
+    print("| VFM + adapter | trainable params | fp32 s/step (wall / CPU) | bf16 s/step (wall / CPU) | "
+          "bf16 speed-up (CPU) | peak RSS |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        f, b = r["fp32"], r["bf16"]
+        print(f"| {r['vfm']} + {r['adapter']} | {r['params'] / 1e6:.2f}M | {f['wall_s']:.2f} / {f['cpu_s']:.2f} | "
+              f"{b['wall_s']:.2f} / {b['cpu_s']:.2f} | {f['cpu_s'] / b['cpu_s']:.2f}x | "
+              f"{r['peak_rss_gib']:.2f} GiB |")
+
+
+class StageTimer:
+    """Wall seconds per named stage: ``t = tick(name, t)`` closes the stage that started at ``t``."""
+
+    def __init__(self) -> None:
+        self.times: dict[str, float] = {}
+
+    def tick(self, name: str, start: float) -> float:
+        now = time.perf_counter()
+        self.times[name] = now - start
+        print(f"    {name}: {now - start:.2f} s, RSS now {current_rss_gib():.2f} GiB", flush=True)
+        return now
+
+
+def run_paper(args: argparse.Namespace) -> None:
+    """One paper-scale training step on one sample, timed stage by stage."""
+    import torch
+
+    from vg3s.data import collate_batch
+    from vg3s.engine.evaluate import autocast_for
+    from vg3s.engine.model import ModelOutput, _float_gaussians
+    from vg3s.occupancy.splatting import splat_occupancy
+
+    overrides = ["+vfm=vggt", "+adapter=hgfa", "scale=paper", "data=synthetic", "data.grid.voxel_size=0.5",
+                 "data.image_size=[294,518]", "data.synthetic.native_size=[294,518]", "data.synthetic.num_train=1",
+                 "data.synthetic.num_val=1", "data.synthetic.frames_per_scene=1", "data.num_workers=0",
+                 f"train.precision={args.paper_precision}"]
+    t0 = time.perf_counter()
+    cfg, pipe, trainer = _trainer(overrides, Path(args.out) / "paper")
+    setup_s = time.perf_counter() - t0
+    model, grid = pipe.model, pipe.model.grid
+    batch = collate_batch([pipe.train_ds[0]])
+    print(f"paper scale: VGGT {model.vfm.variant} ({sum(p.numel() for p in model.vfm.parameters()) / 1e6:.0f}M "
+          f"frozen, {model.vfm.compute_dtype}), HGFA, J = {cfg.decoder.num_gaussians}, grid {grid.shape}, "
+          f"images {pipe.image_size}, trainable {sum(p.numel() for p in trainer.params) / 1e6:.2f}M, "
+          f"setup {setup_s:.0f} s, {args.threads} thread(s), precision {args.paper_precision}")
+    dev = torch.device("cpu")
+    for rep in range(args.paper_reps):
+        stages = StageTimer()
+        tick = stages.tick
+        t = time.perf_counter()
+        cpu0 = time.process_time()
+        with autocast_for(dev, args.paper_precision):
+            tokens = model.vfm(batch.images)
+            t = tick("VFM forward (frozen, bf16)", t)
+            pyramid = model.adapter(tokens)
+            t = tick("HGFA forward", t)
+            dec = model.decoder(pyramid, batch.lidar2img[:, -1], pipe.image_size)
+            t = tick("decoder forward", t)
+        with torch.autocast("cpu", enabled=False):
+            probs = splat_occupancy(_float_gaussians(dec.gaussians[-1]), grid, float(cfg.model.splat.scale_multiplier))
+        t = tick("splatting forward", t)
+        terms = trainer.criterion(ModelOutput(probs, dec.gaussians, dec.depth_logits), batch)
+        t = tick("loss", t)
+        trainer.optimizer.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        t = tick("backward (all stages)", t)
+        torch.nn.utils.clip_grad_norm_(trainer.params, float(cfg.train.grad_clip))
+        trainer.optimizer.step()
+        trainer.scheduler.step()
+        tick("clip + AdamW + schedule", t)
+        total = sum(stages.times.values())
+        cpu = time.process_time() - cpu0
+        print(f"\nrep {rep}: total {total:.1f} s wall ({cpu:.1f} s CPU), loss {float(terms['loss']):.3f}")
+        for name, s in stages.times.items():
+            print(f"  {name:<28} {s:7.2f} s  {100 * s / total:5.1f} %")
+    print(f"peak RSS {peak_rss_gib():.2f} GiB (targets: <= 30 s per step, <= 16 GiB)")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--demo", action="store_true")
+    p.add_argument("--paper", action="store_true")
+    p.add_argument("--one", nargs=2, metavar=("VFM", "ADAPTER"), help=argparse.SUPPRESS)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--paper-reps", type=int, default=2)
+    p.add_argument("--paper-precision", default="bf16", choices=("fp32", "bf16"),
+                   help="autocast of the adapter + decoder (the VFM always runs in bf16)")
+    p.add_argument("--out", default="/tmp/vg3s-bench-train")
+    args = p.parse_args()
+    import torch
+
+    torch.set_num_threads(args.threads)
+    if args.one:
+        print(json.dumps(one_demo(*args.one, args.steps, Path(args.out) / args.one[0])))
+        return
+    if not (args.demo or args.paper):
+        args.demo = args.paper = True
+    if args.demo:
+        run_demo(args)
+    if args.paper:
+        run_paper(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,80 @@
+"""``task=predict``: occupancy files in the SurroundOcc format plus PNG pictures for a few samples.
+
+Output, under the run directory::
+
+    predictions/<token>.npy          # int64 [n, 4] = ix, iy, iz, label of every non-empty voxel
+    pictures/<token>_cameras.png     # the six input cameras
+    pictures/<token>_bev.png         # bird's-eye semantic map, prediction vs ground truth
+    pictures/<token>_voxels.png      # 3D voxel rendering of the prediction
+    pictures/iou_per_class.png       # per-class IoU over the predicted samples
+
+Prediction runs on rank 0 only (it is a small inference job; the other ranks wait).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+from torch.utils.data import Subset
+
+from vg3s.engine.distributed import DistInfo, barrier
+from vg3s.engine.evaluate import autocast_for
+
+__all__ = ["predict"]
+
+log = logging.getLogger("vg3s")
+
+
+@torch.no_grad()
+def predict(cfg: DictConfig, model: torch.nn.Module, ds, run_dir: Path, dist: DistInfo,
+            device: torch.device) -> dict[str, Any]:
+    """Predict the first ``predict.num_samples`` samples of ``ds`` (all when null); returns the metrics fields."""
+    from vg3s.data.fileio import save_labels
+    from vg3s.engine.data import eval_loader
+    from vg3s.engine.evaluate import metrics_summary
+    from vg3s.engine.visualize import save_bev_comparison, save_cameras, save_iou_bars, save_voxel_rendering
+    from vg3s.occupancy.metrics import OccupancyMetrics
+
+    out: dict[str, Any] = {}
+    if dist.is_main:
+        n = cfg.predict.num_samples
+        subset = Subset(ds, range(min(len(ds), int(n)) if n is not None else len(ds)))
+        loader = eval_loader(subset, batch_size=1, dist=DistInfo(), num_workers=0)
+        pred_dir, pic_dir = run_dir / "predictions", run_dir / "pictures"
+        pred_dir.mkdir(parents=True, exist_ok=True)
+        pic_dir.mkdir(parents=True, exist_ok=True)
+        grid = model.grid
+        metrics = OccupancyMetrics()
+        model.eval()
+        files = []
+        for batch in loader:
+            batch = batch.to(device)
+            with autocast_for(device, str(cfg.train.precision)):
+                pred = model(batch.images, batch.lidar2img).prediction()
+            for b in range(batch.batch_size):
+                token = str(batch.meta[b].get("token", f"sample{len(files)}"))
+                labels = pred[b].cpu().numpy()
+                save_labels(labels, pred_dir / f"{token}.npy")
+                files.append(str(pred_dir / f"{token}.npy"))
+                gt = None if batch.occupancy is None else batch.occupancy[b].cpu().numpy()
+                if cfg.predict.pictures:
+                    save_cameras(batch.images[b, -1].float().cpu().numpy(), pic_dir / f"{token}_cameras.png")
+                    save_bev_comparison(labels, gt, grid.pc_range, pic_dir / f"{token}_bev.png")
+                    save_voxel_rendering(labels, grid.pc_range, grid.voxel_size, pic_dir / f"{token}_voxels.png")
+            if batch.occupancy is not None:
+                metrics.update(pred.cpu(), batch.occupancy.cpu())
+        out["predictions"] = files
+        if cfg.predict.pictures and int(metrics.state()[0].sum()) > 0:  # some labelled voxels were seen
+            summary = metrics_summary(metrics)
+            out.update(summary)
+            save_iou_bars(summary["per_class_iou"], pic_dir / "iou_per_class.png",
+                          title=f"per-class IoU over {len(files)} predicted samples "
+                                f"(SC IoU {100 * summary['sc_iou']:.1f}, mIoU {100 * summary['ssc_miou']:.1f})")
+        log.info("wrote %d predictions to %s and pictures to %s", len(files), pred_dir, pic_dir)
+    barrier()
+    return out
+

@@ -1,0 +1,185 @@
+"""The three tasks behind ``task=train|eval|predict``; each returns the fields it adds to ``metrics.json``."""
+
+from __future__ import annotations
+
+import logging
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from vg3s.engine.distributed import DistInfo, barrier
+
+log = logging.getLogger("vg3s")
+
+__all__ = ["TASKS", "Pipeline", "setup_pipeline", "train_task", "eval_task", "predict_task"]
+
+
+@dataclass
+class Pipeline:
+    model: Any
+    image_size: tuple[int, int]
+    train_ds: Any
+    val_ds: Any
+    timings: dict[str, float]
+
+
+def setup_pipeline(cfg: DictConfig, dist: DistInfo, device: torch.device) -> Pipeline:
+    """The seeded model on ``device``, then the datasets (rank 0 first, so synthetic data is generated once).
+
+    The global RNG is re-seeded after the data step, so training draws the same numbers whether the data
+    was generated in this run or found in the cache.
+    """
+    from vg3s.engine.app import seed_everything
+    from vg3s.engine.build import build_datasets, build_model
+
+    timings: dict[str, float] = {}
+    seed_everything(int(cfg.seed))
+    t0 = time.perf_counter()
+    model, image_size = build_model(cfg)
+    model.to(device)
+    timings["build_s"] = time.perf_counter() - t0
+    num_frames = int(OmegaConf.select(cfg, "vfm.num_frames", default=1) or 1)
+    data = None
+    if dist.is_main:
+        data = build_datasets(cfg, image_size, num_frames)
+    barrier()
+    if not dist.is_main:
+        data = build_datasets(cfg, image_size, num_frames)
+    train_ds, val_ds, timings["data_s"] = data
+    seed_everything(int(cfg.seed) + dist.rank)
+    log.info("data: %d train / %d val samples at %dx%d (%.1f s); model built in %.1f s", len(train_ds), len(val_ds),
+             image_size[0], image_size[1], timings["data_s"], timings["build_s"])
+    return Pipeline(model, tuple(image_size), train_ds, val_ds, timings)
+
+
+def _val_loader(cfg: DictConfig, ds, dist: DistInfo):
+    from vg3s.engine.data import eval_loader
+
+    return eval_loader(ds, batch_size=int(cfg.eval.batch_size), dist=dist,
+                       num_workers=int(cfg.data.get("num_workers", 0) or 0))
+
+
+def _baselines(pipe: Pipeline, dist: DistInfo) -> dict[str, Any]:
+    """Metrics of the all-empty and the per-voxel most-frequent-label predictors on the val split."""
+    from vg3s.engine.evaluate import evaluate_labels, label_batches, most_frequent_label_map
+    from vg3s.interfaces import EMPTY_LABEL
+
+    t0 = time.perf_counter()
+    shape = pipe.model.grid.shape
+    prior = most_frequent_label_map(label_batches(pipe.train_ds, dist), shape)
+    out = {
+        "all_empty": evaluate_labels(lambda gt: torch.full_like(gt, EMPTY_LABEL), label_batches(pipe.val_ds, dist)),
+        "most_frequent": evaluate_labels(lambda gt: prior.expand_as(gt), label_batches(pipe.val_ds, dist)),
+    }
+    log.info("baselines computed in %.1f s", time.perf_counter() - t0)
+    return out
+
+
+def _evaluate_and_report(cfg: DictConfig, pipe: Pipeline, run_dir: Path, dist: DistInfo, device: torch.device,
+                         record: dict[str, Any]) -> dict[str, Any]:
+    from vg3s.engine.evaluate import evaluate_model, format_table
+    from vg3s.fileio import atomic_write_text
+
+    t0 = time.perf_counter()
+    metrics = evaluate_model(pipe.model, _val_loader(cfg, pipe.val_ds, dist), device, str(cfg.train.precision),
+                             int(cfg.seed))
+    record["timings"]["eval_s"] = time.perf_counter() - t0
+    out: dict[str, Any] = dict(metrics)
+    rows = {"model": metrics}
+    if cfg.eval.baselines:
+        out["baselines"] = _baselines(pipe, dist)
+        rows.update({f"baseline: {k}": v for k, v in out["baselines"].items()})
+    table = format_table(rows)
+    if dist.is_main:
+        print(f"\nvalidation ({len(pipe.val_ds)} samples), IoU in %:\n{table}\n", flush=True)
+        atomic_write_text(run_dir / "table.md", table + "\n")
+    return out
+
+
+def _load_weights(cfg: DictConfig, model: torch.nn.Module) -> str:
+    from vg3s.engine.build import config_diff
+    from vg3s.engine.checkpoint import load_checkpoint, load_trainable_state, resolve_checkpoint_path
+
+    if cfg.ckpt is None:
+        raise ValueError(f"task={cfg.task} needs ckpt=PATH: a checkpoint file (checkpoints/last.pt) or the run "
+                         "directory of a training run")
+    path = resolve_checkpoint_path(cfg.ckpt)
+    ckpt = load_checkpoint(path)
+    load_trainable_state(model, ckpt["model"], source=f"checkpoint {path}",
+                         config_diff=config_diff(ckpt.get("config"), cfg))
+    log.info("loaded %s (step %s)", path, (ckpt.get("progress") or {}).get("step"))
+    return str(path)
+
+
+# --------------------------------------------------------------------------- tasks
+def train_task(cfg: DictConfig, run_dir: Path, dist: DistInfo, device: torch.device,
+               record: dict[str, Any]) -> dict[str, Any]:
+    from vg3s.engine.evaluate import evaluate_model
+    from vg3s.engine.model import count_parameters
+    from vg3s.engine.outputs import ScalarWriter
+    from vg3s.engine.trainer import Trainer
+
+    pipe = setup_pipeline(cfg, dist, device)
+    record["timings"].update(pipe.timings)
+    record["params"] = count_parameters(pipe.model)
+    record["image_size"] = list(pipe.image_size)
+    log.info("parameters: %(trainable)d trainable, %(frozen)d frozen", record["params"])
+    writer = ScalarWriter(run_dir, tensorboard=bool(cfg.train.tensorboard)) if dist.is_main else None
+    val = _val_loader(cfg, pipe.val_ds, dist)
+    trainer = Trainer(cfg, pipe.model, pipe.train_ds, run_dir, dist, device, writer=writer,
+                      evaluate=lambda m: evaluate_model(m, val, device, str(cfg.train.precision), int(cfg.seed)))
+    t0 = time.perf_counter()
+    try:
+        status = trainer.fit(resume=cfg.resume)
+    finally:
+        record["timings"]["train_s"] = time.perf_counter() - t0
+        record.update(_train_summary(trainer))
+        if writer is not None:
+            writer.close()
+    if status != "ok":
+        return {"status": status}
+    return _evaluate_and_report(cfg, pipe, run_dir, dist, device, record)
+
+
+def _train_summary(trainer) -> dict[str, Any]:
+    times = trainer.step_times[1:] or trainer.step_times  # the first step includes lazy initialisation
+    losses = trainer.state.history.get("loss", [])
+    k = max(1, len(losses) // 10)
+    return {"steps": trainer.state.step, "total_steps": trainer.total_steps,
+            "skipped_steps": trainer.state.skipped_steps,
+            "checkpoint": str(trainer.last_good_ckpt) if trainer.last_good_ckpt else None,
+            "loss_first": statistics.fmean(losses[:k]) if losses else None,
+            "loss_last": statistics.fmean(losses[-k:]) if losses else None,
+            "s_per_step": statistics.median(times) if times else None}
+
+
+def eval_task(cfg: DictConfig, run_dir: Path, dist: DistInfo, device: torch.device,
+              record: dict[str, Any]) -> dict[str, Any]:
+    from vg3s.engine.model import count_parameters
+
+    pipe = setup_pipeline(cfg, dist, device)
+    record["timings"].update(pipe.timings)
+    record["params"] = count_parameters(pipe.model)
+    record["checkpoint"] = _load_weights(cfg, pipe.model)
+    return _evaluate_and_report(cfg, pipe, run_dir, dist, device, record)
+
+
+def predict_task(cfg: DictConfig, run_dir: Path, dist: DistInfo, device: torch.device,
+                 record: dict[str, Any]) -> dict[str, Any]:
+    from vg3s.engine.predict import predict
+
+    pipe = setup_pipeline(cfg, dist, device)
+    record["timings"].update(pipe.timings)
+    record["checkpoint"] = _load_weights(cfg, pipe.model)
+    t0 = time.perf_counter()
+    out = predict(cfg, pipe.model, pipe.val_ds, run_dir, dist, device)
+    record["timings"]["predict_s"] = time.perf_counter() - t0
+    return out
+
+
+TASKS = {"train": train_task, "eval": eval_task, "predict": predict_task}

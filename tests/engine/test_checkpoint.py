@@ -1,0 +1,103 @@
+"""Checkpoint files: atomic, weights-only, trainable parameters only, mismatch listing, RNG round trip."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import random
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from vg3s.engine.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    load_trainable_state,
+    resolve_checkpoint_path,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+    trainable_state_dict,
+)
+
+
+class _Frozen(nn.Module):
+    frozen = True
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.w = nn.Linear(3, 3)
+
+
+class _Model(nn.Module):
+    def __init__(self, width: int = 4) -> None:
+        super().__init__()
+        self.vfm = _Frozen()
+        self.head = nn.Linear(3, width)
+        self.norm = nn.BatchNorm1d(width)
+
+
+def test_trainable_state_skips_frozen_modules_and_keeps_buffers():
+    state = trainable_state_dict(_Model())
+    assert not any(k.startswith("vfm.") for k in state)
+    assert {"head.weight", "head.bias", "norm.running_mean", "norm.num_batches_tracked"} <= set(state)
+
+
+def test_round_trip_is_weights_only_and_atomic(tmp_path):
+    m = _Model()
+    path = save_checkpoint(tmp_path / "checkpoints" / "last.pt", {"model": trainable_state_dict(m), "rng": rng_state()})
+    assert [p.name for p in path.parent.iterdir()] == ["last.pt"]  # no temp file left behind
+    ckpt = load_checkpoint(tmp_path)  # a run directory resolves to checkpoints/last.pt
+    m2 = _Model()
+    load_trainable_state(m2, ckpt["model"])
+    assert torch.equal(m2.head.weight, m.head.weight)
+    assert not torch.equal(m2.vfm.w.weight, m.vfm.w.weight)  # frozen weights are not in the file
+
+
+def test_code_carrying_pickle_is_refused(tmp_path):
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("echo pwned > " + str(tmp_path / "pwned"),))
+
+    bad = tmp_path / "evil.pt"
+    torch.save({"format": "vg3s-checkpoint", "model": {}, "x": Evil()}, bad, pickle_module=pickle)
+    with pytest.raises(CheckpointError, match="weights-only"):
+        load_checkpoint(bad)
+    assert not (tmp_path / "pwned").exists()
+
+
+def test_corrupt_and_missing_files_are_named(tmp_path):
+    (tmp_path / "junk.pt").write_bytes(b"not a zip")
+    with pytest.raises(CheckpointError, match="junk.pt"):
+        load_checkpoint(tmp_path / "junk.pt")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        resolve_checkpoint_path(tmp_path / "nope.pt")
+    with pytest.raises(CheckpointError, match="no checkpoint in run directory"):
+        resolve_checkpoint_path(tmp_path)
+    torch.save({"weights": torch.zeros(1)}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not a vg3s checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
+
+
+def test_mismatched_checkpoint_lists_keys_and_config_differences():
+    src = _Model(width=4).state_dict()
+    src = {k: v for k, v in src.items() if not k.startswith("vfm.")}
+    src["extra.weight"] = torch.zeros(1)
+    del src["norm.bias"]
+    with pytest.raises(CheckpointError) as e:
+        load_trainable_state(_Model(width=5), src, config_diff=["decoder.dim: 4 -> 5"])
+    msg = str(e.value)
+    assert "missing in checkpoint (1):\n  norm.bias" in msg
+    assert "unexpected in checkpoint (1):\n  extra.weight" in msg
+    assert "head.weight: checkpoint [4, 3] vs model [5, 3]" in msg
+    assert "decoder.dim: 4 -> 5" in msg
+
+
+def test_rng_state_round_trip():
+    state = rng_state()
+    a = (torch.rand(3), np.random.rand(3), random.random())
+    set_rng_state(state)
+    b = (torch.rand(3), np.random.rand(3), random.random())
+    assert torch.equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and a[2] == b[2]

@@ -1,0 +1,85 @@
+"""task=eval / task=predict outputs, and the bad-input messages of the engine."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vg3s.data import DataError
+from vg3s.engine.app import run_task
+from vg3s.engine.checkpoint import CheckpointError
+from vg3s.engine.evaluate import TABLE_COLUMNS
+from vg3s.interfaces import CLASS_NAMES
+
+
+def _metrics(run_dir: Path) -> dict:
+    return json.loads((run_dir / "metrics.json").read_text())
+
+
+@pytest.fixture
+def trained(tiny_cfg, tmp_path) -> Path:
+    run_task(tiny_cfg("train.max_steps=4", "train.eval_every=100", run="train"))
+    return tmp_path / "train"
+
+
+def test_eval_prints_the_table1_layout_and_reproduces_training_metrics(trained, tiny_cfg, tmp_path, capsys):
+    run_task(tiny_cfg("task=eval", f"ckpt={trained}", run="eval"))
+    out = capsys.readouterr().out
+    header = next(line for line in out.splitlines() if line.startswith("| Method"))
+    assert [c.strip() for c in header.strip("|").split("|")] == ["Method", "SC IoU", "SSC mIoU", *TABLE_COLUMNS]
+    assert len(TABLE_COLUMNS) == len(CLASS_NAMES) == 16
+    rows = [line.split("|")[1].strip() for line in out.splitlines() if line.startswith("| ") and "Method" not in line]
+    assert rows == ["model", "baseline: all_empty", "baseline: most_frequent"]
+    ev, tr = _metrics(tmp_path / "eval"), _metrics(trained)
+    assert ev["status"] == "ok" and ev["checkpoint"].endswith("last.pt")
+    # same weights, same validation split: the same numbers as the end of training
+    assert ev["sc_iou"] == pytest.approx(tr["sc_iou"]) and ev["ssc_miou"] == pytest.approx(tr["ssc_miou"])
+    assert ev["per_class_iou"] == pytest.approx(tr["per_class_iou"])
+    assert (tmp_path / "eval" / "table.md").is_file()
+
+
+def test_predict_writes_surroundocc_files_and_pictures(trained, tiny_cfg, tmp_path):
+    run_task(tiny_cfg("task=predict", f"ckpt={trained / 'checkpoints' / 'last.pt'}", "predict.num_samples=2",
+                      run="pred"))
+    run = tmp_path / "pred"
+    m = _metrics(run)
+    assert m["status"] == "ok" and len(m["predictions"]) == 2
+    for f in m["predictions"]:
+        occ = np.load(f, allow_pickle=False)
+        assert occ.ndim == 2 and occ.shape[1] == 4 and occ.dtype == np.int64
+        assert (occ[:, :3] >= 0).all() and (occ[:, :3] < np.array([20, 20, 4])).all()
+        assert ((occ[:, 3] >= 0) & (occ[:, 3] <= 16)).all()  # empty voxels are not stored
+        token = Path(f).stem
+        for kind in ("cameras", "bev", "voxels"):
+            png = run / "pictures" / f"{token}_{kind}.png"
+            assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (run / "pictures" / "iou_per_class.png").stat().st_size > 1000
+    assert 0.0 <= m["sc_iou"] <= 1.0
+
+
+def test_checkpoint_from_another_configuration_lists_mismatched_keys(trained, tiny_cfg, tmp_path):
+    with pytest.raises(CheckpointError) as e:
+        run_task(tiny_cfg("task=eval", f"ckpt={trained}", "decoder.dim=16", run="bad"))
+    msg = str(e.value)
+    assert "does not match this model configuration" in msg and "shape mismatch" in msg
+    assert "decoder.anchor_encoder" in msg or "decoder." in msg
+    assert "decoder.dim: 32 -> 16" in msg and "model.dim: 32 -> 16" in msg
+    assert _metrics(tmp_path / "bad")["status"] == "failed"
+
+
+def test_eval_without_ckpt_says_how(tiny_cfg):
+    with pytest.raises(ValueError, match=r"task=eval needs ckpt=PATH"):
+        run_task(tiny_cfg("task=eval"))
+
+
+def test_missing_dataset_path_says_where_and_how(tiny_cfg, tmp_path):
+    missing = tmp_path / "no-nuscenes"
+    with pytest.raises(DataError) as e:
+        run_task(tiny_cfg("data=nuscenes", f"data.root={missing}", "data.image_size=[28,56]"))
+    msg = str(e.value)
+    assert str(missing) in msg and "data=synthetic" in msg and "generate" in msg
+    m = _metrics(tmp_path / "run")
+    assert m["status"] == "failed" and "DataError" in m["error"]
