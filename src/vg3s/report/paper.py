@@ -73,6 +73,12 @@ TABLES: dict[str, PaperTable] = {t.name: t for t in (
         PaperRow("K=4", "K = 4", 33.29, 21.10),
         PaperRow("K=6", "K = 6", 32.57, 20.55),
     )),
+    PaperTable("ministudy", "Mini-study: pretrained demo VFMs (demo scale; paper numbers = Table 2, nuScenes)", (
+        PaperRow("gaussianformer2", "GaussianFormer-2 (trainable ResNet + FPN)", 30.56, 20.02),
+        PaperRow("vggt_random_hgfa", "VG3S-VGGT, random init (control)", None, None),
+        PaperRow("dinov2_hgfa", "VG3S-DINOv2, semantic-only pretrained", 32.34, 20.42),
+        PaperRow("vggt_hgfa", "VG3S-VGGT, geometry pretrained", 33.29, 21.10),
+    )),
 )}
 
 

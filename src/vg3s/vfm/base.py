@@ -97,6 +97,10 @@ def cast_matmul_weights_(module: nn.Module, dtype: torch.dtype) -> nn.Module:
 def finish_build(vfm: V, weights: str | None) -> V:
     """Load ``weights`` into ``vfm.encoder`` (strict) or warn that it is random; cast for frozen bf16."""
     layout = vfm.layout
+    if weights == "demo":  # the small weights vg3s ships for the demo scale (vg3s/weights/manifest.json)
+        from vg3s.weights import default_weights
+
+        weights = default_weights(layout.family.lower(), vfm.variant)  # None: no shipped file -> random init
     if weights:
         load_weights(vfm.encoder, weights, layout, vfm.variant)
     else:

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 _DEMO: dict[str, dict[str, Any]] = {"demo": {"variant": "tiny"}}
+# the families vg3s ships pretrained demo weights for (vg3s/weights, `python -m vg3s pretrain`)
+_DEMO_PRETRAINED: dict[str, dict[str, Any]] = {"demo": {"variant": "tiny", "weights": "demo"}}
 
 
 @dataclass
@@ -17,8 +19,9 @@ class VFMConfigBase:
     """Fields every built-in VFM shares.
 
     Attributes:
-        weights: path of an official checkpoint (``.pt``, ``.pth`` or ``.safetensors``); ``None`` keeps the
-            random initialisation and logs a loud warning.
+        weights: path of an official checkpoint (``.pt``, ``.pth`` or ``.safetensors``); ``"demo"`` the small
+            weights vg3s ships for the variant (VGGT / DINOv2 ``tiny``: the demo scale's default); ``None``
+            keeps the random initialisation and logs a loud warning.
         frozen: keep the VFM frozen (eval mode, no gradients, not in the optimizer). ``False`` fine-tunes it.
         compute_dtype: ``bfloat16`` (default; autocast, fast on AMX CPUs and GPUs) or ``float32``.
     """
@@ -38,7 +41,7 @@ class VGGTConfig(VFMConfigBase):
 
     _target_: str = "vg3s.vfm.vggt.build_vggt"
     variant: str = "vggt-1b"
-    scales: ClassVar[dict[str, dict[str, Any]]] = _DEMO
+    scales: ClassVar[dict[str, dict[str, Any]]] = _DEMO_PRETRAINED
 
 
 @dataclass
@@ -75,7 +78,7 @@ class DINOv2Config(VFMConfigBase):
 
     _target_: str = "vg3s.vfm.dinov2.build_dinov2"
     variant: str = "vitl14_reg"
-    scales: ClassVar[dict[str, dict[str, Any]]] = _DEMO
+    scales: ClassVar[dict[str, dict[str, Any]]] = _DEMO_PRETRAINED
 
 
 @dataclass

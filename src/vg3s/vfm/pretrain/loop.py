@@ -1,0 +1,265 @@
+"""The pretraining loop: a small VFM + light heads trained on a cached pool of synthetic views.
+
+Optimisation follows VGGT's training config (``training/config/*.yaml``): AdamW (weight decay
+0.05), a linear warm-up over the first 5 % of the steps then a cosine decay to ~0, gradient
+clipping at norm 1.0 and bf16 autocast with float32 master weights. Every source of randomness is
+a function of ``(seed, step)`` -- the sample order is a per-epoch permutation drawn from
+``rng([seed, epoch])``, the photometric distortion from ``rng([seed, step])`` and the heads'
+initialisation from ``torch.manual_seed(seed)`` -- so a resumed run continues exactly as an
+uninterrupted one would.
+
+The run directory ``out`` receives ``checkpoint.pt`` (backbone + heads + optimizer + step + loss
+history, written atomically every ``ckpt_every`` steps, at the end and on Ctrl-C), ``run.json``
+(the config, seeds, losses and timings) and, at the end, the exported backbone (see
+:mod:`vg3s.vfm.pretrain.export`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vg3s.data.transforms import photometric_distortion
+from vg3s.fileio import atomic_path, atomic_write_text
+from vg3s.interfaces import VFM
+from vg3s.vfm.checkpoint import RandomInitWarning
+from vg3s.vfm.pretrain.data import PoolSpec, ensure_pool, load_pool, point_maps, pose_encoding
+from vg3s.vfm.pretrain.objectives import make_objective
+
+__all__ = ["FAMILIES", "DEFAULT_OBJECTIVE", "PretrainConfig", "PretrainResult", "build_backbone", "make_batch",
+           "pretrain"]
+
+#: families that can be pretrained -> dotted path of their builder
+FAMILIES = {"vggt": "vg3s.vfm.vggt:build_vggt", "dinov2": "vg3s.vfm.dinov2:build_dinov2"}
+DEFAULT_OBJECTIVE = {"vggt": "geometry", "dinov2": "semantic"}
+
+
+@dataclass
+class PretrainConfig:
+    """Settings of one pretraining run (the CLI flags of ``python -m vg3s pretrain``)."""
+
+    family: str = "vggt"
+    variant: str = "tiny"
+    objective: str | None = None  # None: DEFAULT_OBJECTIVE[family]
+    steps: int = 1000
+    batch_size: int = 2
+    lr: float = 1e-3
+    weight_decay: float = 0.05
+    warmup: float = 0.05  # fraction of steps
+    grad_clip: float = 1.0
+    grad_weight: float = 0.0  # geometry objective: weight of the confidence-weighted gradient term
+    precision: str = "fp32"  # fp32 | bf16 (autocast; slower than fp32 at the tiny widths on CPU)
+    photometric: bool = True
+    seed: int = 0
+    out: str = "pretrain-out"
+    cache_dir: str = "~/.cache/vg3s/pretrain"
+    ckpt_every: int = 100
+    log_every: int = 10
+    pool: PoolSpec = field(default_factory=PoolSpec)
+
+    def __post_init__(self) -> None:
+        errors = []
+        if self.family not in FAMILIES:
+            errors.append(f"--vfm must be one of {', '.join(FAMILIES)}, got {self.family!r}")
+        if self.objective is None and self.family in DEFAULT_OBJECTIVE:
+            self.objective = DEFAULT_OBJECTIVE[self.family]
+        for name in ("steps", "batch_size", "ckpt_every", "log_every"):
+            if int(getattr(self, name)) < 1:
+                errors.append(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0 or not math.isfinite(self.lr):
+            errors.append(f"--lr must be a positive number, got {self.lr}")
+        if self.precision not in ("bf16", "fp32"):
+            errors.append(f"--precision must be bf16 or fp32, got {self.precision!r}")
+        if errors:
+            raise ValueError("invalid pretraining settings:\n  - " + "\n  - ".join(errors))
+
+
+@dataclass
+class PretrainResult:
+    """What a finished run produced: the exported backbone, the loss history and timings."""
+
+    out: Path
+    backbone: Path
+    steps: int
+    history: list[dict[str, float]]
+    wall_s: float
+
+
+def build_backbone(family: str, variant: str, precision: str = "fp32") -> VFM:
+    """A trainable, randomly initialised VFM of ``family`` / ``variant`` (the random-init warning is expected)."""
+    import importlib
+
+    module, fn = FAMILIES[family].split(":")
+    log = logging.getLogger("vg3s.vfm.checkpoint")
+    level = log.level
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RandomInitWarning)
+        log.setLevel(logging.ERROR)  # a random start is the point of pretraining: silence the loud warning here
+        try:
+            return getattr(importlib.import_module(module), fn)(
+                variant=variant, weights=None, frozen=False,
+                compute_dtype="bfloat16" if precision == "bf16" else "float32")
+        finally:
+            log.setLevel(level)
+
+
+def make_batch(pool: dict[str, np.ndarray], idx: np.ndarray, image_size: tuple[int, int],
+               rng: np.random.Generator | None) -> dict[str, torch.Tensor]:
+    """Samples ``idx`` of a pool as tensors (see :mod:`vg3s.vfm.pretrain.objectives` for the keys).
+
+    ``rng`` applies the photometric distortion of the occupancy training data per camera; ``None`` skips it.
+    """
+    images = pool["images"][idx].astype(np.float32) / 255.0  # [B, S, H, W, 3]
+    if rng is not None:
+        images = np.stack([[photometric_distortion(im, rng) for im in views] for views in images])
+    depth = pool["depth"][idx].astype(np.float32)
+    k, c2r = pool["intrinsic"][idx], pool["cam_to_ref"][idx]
+    return {
+        "images": torch.from_numpy(np.ascontiguousarray(images.transpose(0, 1, 4, 2, 3))),
+        "depth": torch.from_numpy(depth),
+        "valid": torch.from_numpy(depth > 0),
+        "labels": torch.from_numpy(pool["labels"][idx].astype(np.int64)),
+        "points": torch.from_numpy(point_maps(depth, k, c2r).astype(np.float32)),
+        "pose": torch.from_numpy(pose_encoding(c2r, k, image_size)),
+    }
+
+
+def _lr_factor(step: int, total: int, warmup: float) -> float:
+    """Linear warm-up from ~0 over ``warmup * total`` steps, then cosine to 0 (VGGT's schedule)."""
+    w = max(1, round(warmup * total))
+    if step < w:
+        return (step + 1) / w
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - w) / max(1, total - w))))
+
+
+def _batch_indices(step: int, batch: int, n: int, seed: int) -> np.ndarray:
+    """Samples of step ``step``: consecutive slices of per-epoch permutations ``rng([seed, epoch])``."""
+    flat = np.arange(step * batch, (step + 1) * batch)
+    epochs, pos = flat // n, flat % n
+    perms = {e: np.random.default_rng([seed, int(e)]).permutation(n) for e in set(epochs.tolist())}
+    return np.array([perms[int(e)][p] for e, p in zip(epochs, pos)])
+
+
+class _Checkpointer:
+    """Atomic save / load of the full training state (``torch.load(weights_only=True)``)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def save(self, model: torch.nn.Module, opt: torch.optim.Optimizer, step: int, history: list[dict],
+             cfg: PretrainConfig) -> None:
+        state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+                 "history": history, "config": _jsonable(asdict(cfg))}
+        with atomic_path(self.path) as tmp:
+            torch.save(state, tmp)
+
+    def load(self, model: torch.nn.Module, opt: torch.optim.Optimizer, cfg: PretrainConfig) -> tuple[int, list]:
+        if not self.path.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at {self.path}; run without --resume to start")
+        try:
+            state = torch.load(self.path, map_location="cpu", weights_only=True)
+        except Exception as e:
+            raise RuntimeError(f"--resume: checkpoint {self.path} is corrupt ({type(e).__name__}: {e}); delete "
+                               f"it to start over") from e
+        saved = state.get("config", {})
+        for key in ("family", "variant", "objective", "batch_size", "seed", "pool"):
+            if saved.get(key) != _jsonable(asdict(cfg))[key]:
+                raise ValueError(f"--resume: checkpoint {self.path} was trained with {key}={saved.get(key)!r}, "
+                                 f"this run has {key}={_jsonable(asdict(cfg))[key]!r}; use the same settings or a "
+                                 f"new --out")
+        model.load_state_dict(state["model"], strict=True)
+        opt.load_state_dict(state["optimizer"])
+        return int(state["step"]), list(state["history"])
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+class _Model(torch.nn.Module):
+    """Backbone + objective heads in one module so that one state dict / optimizer covers both."""
+
+    def __init__(self, vfm: VFM, objective: torch.nn.Module) -> None:
+        super().__init__()
+        self.vfm, self.objective = vfm, objective
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return self.objective(self.vfm, batch)
+
+
+def pretrain(cfg: PretrainConfig, resume: bool = False, show_progress: bool = True) -> PretrainResult:
+    """Run (or continue, with ``resume``) the pretraining described by ``cfg``; export the backbone at the end."""
+    from tqdm import tqdm
+
+    from vg3s.vfm.pretrain.export import export_backbone
+
+    out = Path(cfg.out).expanduser()
+    out.mkdir(parents=True, exist_ok=True)
+    spec = cfg.pool
+    pool = load_pool(ensure_pool(spec, cfg.cache_dir, show_progress), spec)
+    n = len(pool["images"])
+    torch.manual_seed(cfg.seed)
+    vfm = build_backbone(cfg.family, cfg.variant, cfg.precision)
+    model = _Model(vfm, make_objective(cfg.objective, vfm, spec.image_size, cfg.grad_weight))
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    ckpt = _Checkpointer(out / "checkpoint.pt")
+    step, history = ckpt.load(model, opt, cfg) if resume else (0, [])
+    model.train()
+    t0 = time.perf_counter()
+    wall_before = history[-1]["wall_s"] if history else 0.0
+    bar = tqdm(total=cfg.steps, initial=step, desc=f"pretrain {cfg.family}-{cfg.variant} ({cfg.objective})",
+               unit="step", disable=not show_progress)
+    running: dict[str, float] = {}
+    try:
+        while step < cfg.steps:
+            idx = _batch_indices(step, cfg.batch_size, n, cfg.seed)
+            rng = np.random.default_rng([cfg.seed, step, 1]) if cfg.photometric else None
+            batch = make_batch(pool, idx, spec.image_size, rng)
+            for g in opt.param_groups:
+                g["lr"] = cfg.lr * _lr_factor(step, cfg.steps, cfg.warmup)
+            losses = model(batch)
+            if not torch.isfinite(losses["loss"]):
+                raise FloatingPointError(f"pretraining loss is {losses['loss'].item()} at step {step}; the last "
+                                         f"good checkpoint is {ckpt.path} -- lower --lr or use --precision fp32")
+            opt.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            step += 1
+            for k, v in losses.items():
+                running[k] = running.get(k, 0.0) + float(v.detach())
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                count = step % cfg.log_every or cfg.log_every
+                rec = {"step": step, **{k: v / count for k, v in running.items()},
+                       "lr": opt.param_groups[0]["lr"], "wall_s": wall_before + time.perf_counter() - t0}
+                history.append(rec)
+                running = {}
+                bar.set_postfix(loss=f"{rec['loss']:.4f}")
+            bar.update(1)
+            if step % cfg.ckpt_every == 0 or step == cfg.steps:
+                ckpt.save(model, opt, step, history, cfg)
+    except KeyboardInterrupt:
+        ckpt.save(model, opt, step, history, cfg)
+        bar.close()
+        raise
+    bar.close()
+    wall = wall_before + time.perf_counter() - t0
+    backbone = export_backbone(vfm, cfg.family, out / f"{cfg.family}-{cfg.variant}-{cfg.objective}.safetensors",
+                               metadata={"objective": cfg.objective, "steps": str(step)})
+    run = {"config": _jsonable(asdict(cfg)), "pool_key": spec.key, "steps": step, "wall_s": round(wall, 1),
+           "history": history, "backbone": backbone.name}
+    atomic_write_text(out / "run.json", json.dumps(run, indent=1))
+    return PretrainResult(out, backbone, step, history, wall)

@@ -1,0 +1,40 @@
+"""Every paper-table sweep preset runs end to end (a few steps, tiny settings) and yields its table."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+
+import pytest
+
+from vg3s.report.paper import TABLES
+
+# tiny but real: every VFM / adapter of the presets is built, trained for 2 steps and evaluated
+TINY = [
+    "data.synthetic.num_train=2", "data.synthetic.num_val=1", "data.synthetic.frames_per_scene=1",
+    "data.synthetic.native_size=[112,224]", "data.image_size=[112,224]",
+    "data.grid.pc_range=[-20,-20,-4,20,20,4]", "data.grid.voxel_size=2.0",
+    "decoder.num_gaussians=48", "decoder.num_random=16", "decoder.num_blocks=1", "decoder.dim=32",
+    "decoder.ffn_dim=64", "decoder.depth_bins=16", "train.max_steps=2", "train.warmup_iters=1",
+    "train.log_every=1", "train.tensorboard=false", "predict.num_samples=1",
+]
+EXTRA = {"table5": ["vfm.variant=small"]}  # K = 3 and 6 must divide the VFM depth: small has N = 12
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("table", sorted(TABLES))
+def test_experiment_preset_sweep(table, tmp_path, synthetic_cache):
+    sweep = tmp_path / "sweep"
+    cmd = [sys.executable, "-m", "vg3s", "--multirun", f"+experiment={table}", f"hydra.sweep.dir={sweep}",
+           f"data.synthetic.cache_dir={synthetic_cache}", *TINY, *EXTRA.get(table, [])]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    with (sweep / "table.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [r["key"] for r in rows] == [r.key for r in TABLES[table].rows]
+    assert all(r["status"] == "ok" and r["n"] == "1" for r in rows), rows
+    assert all(0.0 <= float(r["sc_iou_mean"]) <= 100.0 for r in rows)
+    assert (sweep / "table.png").is_file() and "paper IoU" in (sweep / "table.md").read_text()
