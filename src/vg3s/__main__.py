@@ -6,6 +6,7 @@ Subcommands (handled before Hydra sees the arguments)::
     python -m vg3s data generate|show ...  # synthetic data tools (see `python -m vg3s data -h`)
     python -m vg3s report SWEEP_DIR        # paper-style tables from a multirun directory
     python -m vg3s pretrain ...            # pretrain a small VFM on synthetic data (demo weights)
+    python -m vg3s probe +vfm=NAME         # one VFM forward on a data sample: token shapes and timing
 
 Everything else is the Hydra app::
 
@@ -39,7 +40,8 @@ def _plugins(argv: list[str]) -> int:
 
 
 #: subcommands implemented elsewhere: name -> module with ``main(argv) -> int`` (imported on use)
-SUBCOMMAND_MODULES = {"data": "vg3s.data.cli", "report": "vg3s.report.cli", "pretrain": "vg3s.vfm.pretrain.cli"}
+SUBCOMMAND_MODULES = {"data": "vg3s.data.cli", "report": "vg3s.report.cli", "pretrain": "vg3s.vfm.pretrain.cli",
+                      "probe": "vg3s.engine.probe"}
 
 
 def _subcommand(name: str, argv: list[str]) -> int:

@@ -1,0 +1,43 @@
+"""``python -m vg3s probe +vfm=NAME [overrides]``: one VFM forward on a real data sample.
+
+Composes the app config exactly as a training run would (scale preset, data, ``vfm.*``
+overrides), builds the VFM, loads the first validation sample of ``data`` (the synthetic
+dataset by default, generated on first use) and prints the token shapes, grids, strides and
+timing (:func:`vg3s.vfm.probe.probe_vfm`).
+"""
+
+from __future__ import annotations
+
+import sys
+
+from vg3s.engine.build import build_vfm, resolve_image_size
+from vg3s.registry import PluginError
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not any(a.lstrip("+").startswith("vfm=") for a in argv) or any(a in ("-h", "--help") for a in argv):
+        print("usage: python -m vg3s probe +vfm=NAME [key=value ...]   (e.g. +vfm=dvgt vfm.variant=small)",
+              file=sys.stderr)
+        return 2
+    from vg3s.data import build_datasets, collate_batch
+    from vg3s.registry.hydra import compose
+    from vg3s.vfm.probe import probe_vfm
+
+    try:
+        cfg = compose(argv)
+    except PluginError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    vfm = build_vfm(cfg.vfm)
+    image_size = resolve_image_size(cfg, vfm)
+    num_frames = int(cfg.vfm.get("num_frames", 1) or 1)
+    _, val = build_datasets(cfg.data, image_size, num_frames=num_frames, seed=int(cfg.seed))
+    batch = collate_batch([val[0]])
+    print(f"sample {batch.meta[0].get('token', 0)} of {cfg.data.name} (scale={cfg.scale.name})")
+    print(probe_vfm(vfm, batch.images))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
