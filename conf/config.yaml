@@ -23,6 +23,11 @@ model:
     ce_weight: 10.0
     lovasz_weight: 1.0
 
+vfm_cache:             # opt-in on-disk cache of frozen-VFM tokens, shared by the jobs of a sweep
+  enabled: false       # (keyed by the VFM's weights and the exact input images; vg3s.vfm.token_cache)
+  dir: ~/.cache/vg3s/tokens
+  max_gb: 4.0          # least recently used entries are evicted beyond this
+
 train:
   epochs: 20           # reference GaussianFormer-2 schedule
   max_steps: null      # total optimizer steps; overrides epochs when set

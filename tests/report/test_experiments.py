@@ -35,6 +35,7 @@ def test_experiment_preset_sweep(table, tmp_path, synthetic_cache):
     with (sweep / "table.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert [r["key"] for r in rows] == [r.key for r in TABLES[table].rows]
-    assert all(r["status"] == "ok" and r["n"] == "1" for r in rows), rows
+    seeds = "3" if table == "ministudy" else "1"  # the mini-study sweeps 3 seeds per row
+    assert all(r["status"] == "ok" and r["n"] == seeds for r in rows), rows
     assert all(0.0 <= float(r["sc_iou_mean"]) <= 100.0 for r in rows)
     assert (sweep / "table.png").is_file() and "paper IoU" in (sweep / "table.md").read_text()

@@ -84,6 +84,11 @@ def build_model(cfg: DictConfig):
     from vg3s.occupancy.decoder import GaussianDecoder
 
     vfm = build_vfm(cfg.vfm)
+    cache_cfg = cfg.get("vfm_cache")
+    if cache_cfg is not None and cache_cfg.enabled:
+        from vg3s.vfm.token_cache import CachedVFM, TokenCache
+
+        vfm = CachedVFM(vfm, TokenCache(cache_cfg.dir, int(float(cache_cfg.max_gb) * 2**30)))
     image_size = resolve_image_size(cfg, vfm)
     spec = vfm.spec(image_size)
     dim = int(cfg.model.dim)
@@ -93,6 +98,8 @@ def build_model(cfg: DictConfig):
     fields.pop("_target_", None)
     fields["dim"] = dim
     fields["num_levels"] = pyramid_levels(adapter, spec)
+    # HGFA with K = 1 gives a single level: the depth head then reads that one (default: level 1)
+    fields["depth_level"] = min(int(fields.get("depth_level", 1)), fields["num_levels"] - 1)
     decoder = GaussianDecoder(DecoderConfig(**fields), grid)
     return OccupancyModel(vfm, adapter, decoder, grid, float(cfg.model.splat.scale_multiplier)), image_size
 
