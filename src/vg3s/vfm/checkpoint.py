@@ -26,6 +26,7 @@ from torch import Tensor, nn
 
 __all__ = [
     "CheckpointLayout",
+    "check_strict",
     "CheckpointError",
     "CheckpointMismatchError",
     "RandomInitWarning",
@@ -160,7 +161,7 @@ def _listing(what: str, items: list[str]) -> str:
     return f"\n  {len(items)} {what}: {', '.join(items[:_SHOW])}{more}"
 
 
-def _check_strict(module: nn.Module, state: Mapping[str, Tensor], where: str) -> None:
+def check_strict(module: nn.Module, state: Mapping[str, Tensor], where: str) -> None:
     expected = module.state_dict()
     missing = [k for k in expected if k not in state]
     unexpected = [k for k in state if k not in expected]
@@ -185,7 +186,7 @@ def load_weights(module: nn.Module, path: str | Path, layout: CheckpointLayout, 
     """Load the official checkpoint at ``path`` into ``module`` strictly; return the dropped-key counts."""
     kept, dropped = select_state(read_state_dict(path), layout)
     where = f"{layout.family} checkpoint {path}" + (f" for variant {variant!r}" if variant else "")
-    _check_strict(module, kept, where)
+    check_strict(module, kept, where)
     module.load_state_dict(kept, strict=True)
     n_drop = sum(dropped.values())
     heads = ", ".join(f"{k.rstrip('.')} ({n})" for k, n in dropped.items()) or "none"

@@ -31,7 +31,7 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from vg3s.interfaces import VFM, ContractError, VFMSpec, VFMTokens
-from vg3s.vfm.checkpoint import CheckpointLayout, _check_strict, read_state_dict, select_state, warn_random_init
+from vg3s.vfm.checkpoint import CheckpointLayout, check_strict, read_state_dict, select_state, warn_random_init
 
 __all__ = ["VARIANTS", "ResNetVariant", "BasicBlock", "Bottleneck", "ResNet", "build_resnet", "load_resnet_weights",
            "LAYOUT"]
@@ -282,7 +282,7 @@ def load_resnet_weights(model: ResNet, path: str | Path) -> dict[str, int]:
     where = f"ResNet checkpoint {path} for variant {model.variant!r}"
     # the strict check of load_weights, which we cannot call directly: it reads the file and has no
     # notion of optional keys
-    _check_strict(model, state, where)
+    check_strict(model, state, where)
     model.load_state_dict(state, strict=True)
     log.info("%s: loaded %d tensors; dropped %d classifier tensors (fc.*)", where, len(state), sum(dropped.values()))
     return dropped
