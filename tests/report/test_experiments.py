@@ -39,3 +39,16 @@ def test_experiment_preset_sweep(table, tmp_path, synthetic_cache):
     assert all(r["status"] == "ok" and r["n"] == seeds for r in rows), rows
     assert all(0.0 <= float(r["sc_iou_mean"]) <= 100.0 for r in rows)
     assert (sweep / "table.png").is_file() and "paper IoU" in (sweep / "table.md").read_text()
+
+
+def test_joblib_launcher_preset_runs_jobs_in_parallel_processes(tmp_path, synthetic_cache):
+    pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
+    sweep = tmp_path / "sweep"
+    cmd = [sys.executable, "-m", "vg3s", "--multirun", "+experiment=table3", "+launcher=joblib",
+           f"hydra.sweep.dir={sweep}", f"data.synthetic.cache_dir={synthetic_cache}", *TINY]
+    out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                         check=False, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "Joblib.Parallel(n_jobs=2" in out.stdout + out.stderr
+    with (sweep / "table.csv").open() as f:
+        assert [(r["key"], r["status"]) for r in csv.DictReader(f)] == [("hgfa", "ok"), ("dpt", "ok")]
