@@ -52,3 +52,14 @@ def test_joblib_launcher_preset_runs_jobs_in_parallel_processes(tmp_path, synthe
     assert "Joblib.Parallel(n_jobs=2" in out.stdout + out.stderr
     with (sweep / "table.csv").open() as f:
         assert [(r["key"], r["status"]) for r in csv.DictReader(f)] == [("hgfa", "ok"), ("dpt", "ok")]
+
+
+def test_slurm_launcher_preset_composes_for_a_gpu_cluster():
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    from vg3s.registry.hydra import compose
+
+    cfg = compose(["+experiment=table2", "scale=paper", "+launcher=slurm", "hydra.launcher.partition=gpu"])
+    launcher = cfg.hydra.launcher
+    assert launcher._target_.endswith("submitit_launcher.SlurmLauncher")
+    assert (launcher.partition, launcher.gpus_per_node, launcher.tasks_per_node) == ("gpu", 1, 1)
+    assert launcher.submitit_folder.endswith("/.submitit/%j") and cfg.scale.name == "paper"
