@@ -79,7 +79,8 @@ def _import(path: str) -> Any:
     return getattr(importlib.import_module(mod), name)
 
 
-_registered: dict[tuple[str, str], str] = {}
+#: why a plugin was left out of the ConfigStore by the last register_configs()
+_problems: dict[tuple[str, str], str] = {}
 
 
 def register_configs(cs: ConfigStore | None = None) -> dict[tuple[str, str], str]:
@@ -101,8 +102,8 @@ def register_configs(cs: ConfigStore | None = None) -> dict[tuple[str, str], str
                 problems[(group, name)] = str(e)
             except Exception as e:  # noqa: BLE001 - e.g. a dataclass OmegaConf cannot type
                 problems[(group, name)] = f"{group} plugin {name!r} has an invalid config class: {e}"
-    _registered.clear()
-    _registered.update(problems)
+    _problems.clear()
+    _problems.update(problems)
     for msg in problems.values():
         log.warning(msg)
     return problems
@@ -123,13 +124,9 @@ def check_selection(argv: list[str]) -> None:
         for name in filter(None, (v.strip() for v in value.split(","))):
             if name in presets:
                 continue
-            if (key, name) in _registered:
-                raise PluginError(_registered[(key, name)])
-            try:
-                get_plugin(key, name)
-            except PluginError as e:
-                e.preset_names = sorted(presets)  # type: ignore[attr-defined]
-                raise
+            if (key, name) in _problems:
+                raise PluginError(_problems[(key, name)])
+            get_plugin(key, name)  # raises UnknownPluginError with close matches
 
 
 def compose(overrides: list[str] | None = None, config_name: str = "config") -> DictConfig:
