@@ -94,3 +94,19 @@ def test_swiglu_hidden_width_follows_the_official_rounding(dim, ratio, kind, hid
     assert names == ({"w12", "w3"} if kind == "swiglufused" else {"w1", "w2", "w3"})
     with pytest.raises(ValueError, match="unknown FFN kind"):
         make_ffn("geglu", dim, ratio)
+
+
+def test_mlp_gelu_in_place_without_autograd_matches_the_graph_path():
+    """Frozen VFMs run the GELU in place; the result must equal ``fc2(gelu(fc1(x)))`` and keep ``x`` intact."""
+    torch.manual_seed(0)
+    mlp = make_ffn("mlp", 16, 4.0)
+    x = torch.randn(3, 5, 16)
+    x0 = x.clone()
+    expected = mlp.fc2(F.gelu(mlp.fc1(x)))
+    with torch.no_grad():
+        got = mlp(x)
+    torch.testing.assert_close(got, expected.detach())
+    torch.testing.assert_close(x, x0)
+    y = mlp(x.requires_grad_())  # with autograd: the out-of-place GELU, gradients flow
+    y.sum().backward()
+    assert x.grad is not None and torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0

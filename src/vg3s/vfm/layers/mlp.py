@@ -7,6 +7,7 @@ SwiGLU (the ``plus`` and 7B variants).
 
 from __future__ import annotations
 
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -23,7 +24,11 @@ class Mlp(nn.Module):
         self.fc2 = nn.Linear(hidden, dim, bias=bias)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.fc2(self.act(self.fc1(x)))
+        h = self.fc1(x)
+        # frozen VFMs run without autograd: GELU in place skips a fresh [tokens, hidden] buffer, whose
+        # first-touch page faults cost more than the GELU itself at the paper input (~1 s per VGGT forward)
+        h = self.act(h) if h.requires_grad else torch.ops.aten.gelu_(h)
+        return self.fc2(h)
 
 
 class SwiGLUFFN(nn.Module):
