@@ -4,6 +4,8 @@ Inputs (1 sample, 6 cameras, 1 frame):
 
 * ``paper`` -- the official sizes (``vggt-1b``, ``dggt``, ``dvgt-1``, ``vitl14_reg``, ``vitl16``) at
   the official "crop" size of a 900 x 1600 nuScenes image: 294 x 518 (patch 14) or 288 x 512 (patch 16);
+  the GaussianFormer-2 baseline ``resnet101`` at its full-width input (its reference mode is plain
+  float32: a ResNet has no cast-once path);
 * ``demo`` -- the ``tiny`` variants at 112 x 224.
 
 Modes, measured in the same run:
@@ -42,6 +44,8 @@ FAMILIES = {  # name -> (builder path, official variant)
     "dvgt": ("vg3s.vfm.dvgt:build_dvgt", "dvgt-1"),
     "dinov2": ("vg3s.vfm.dinov2:build_dinov2", "vitl14_reg"),
     "dinov3": ("vg3s.vfm.dinov3:build_dinov3", "vitl16"),
+    # the trainable baseline, timed here as an inference forward (frozen build, no autograd graph)
+    "resnet101": ("vg3s.vfm.resnet:build_resnet", "resnet101"),
 }
 NATIVE = (900, 1600)  # nuScenes camera images
 DEMO_SIZE = (112, 224)
@@ -67,8 +71,9 @@ def run_case(family: str, scale: str, mode: str, reps: int, threads: int) -> dic
     variant = official if scale == "paper" else "tiny"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        vfm = build(variant=variant, compute_dtype="bfloat16" if mode == "vg3s" else "float32")
-    if mode == "reference":
+        extra = {"frozen": True} if family == "resnet101" else {}
+        vfm = build(variant=variant, compute_dtype="bfloat16" if mode == "vg3s" else "float32", **extra)
+    if mode == "reference" and family != "resnet101":  # the ResNet has no cast-once path: compare with fp32
         vfm.compute_dtype = "bfloat16"  # float32 weights under bf16 autocast, the official recipe
     h, w = vfm.preferred_image_size(NATIVE) if scale == "paper" else DEMO_SIZE
     images = torch.rand(1, 1, 6, 3, h, w, generator=torch.Generator().manual_seed(0))
