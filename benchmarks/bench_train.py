@@ -121,7 +121,7 @@ def run_paper(args: argparse.Namespace) -> None:
     overrides = ["+vfm=vggt", "+adapter=hgfa", "scale=paper", "data=synthetic", "data.grid.voxel_size=0.5",
                  "data.image_size=[294,518]", "data.synthetic.native_size=[294,518]", "data.synthetic.num_train=1",
                  "data.synthetic.num_val=1", "data.synthetic.frames_per_scene=1", "data.num_workers=0",
-                 f"train.precision={args.paper_precision}"]
+                 f"train.precision={args.paper_precision}", f"decoder.grad_checkpoint={args.grad_checkpoint}"]
     t0 = time.perf_counter()
     cfg, pipe, trainer = _trainer(overrides, Path(args.out) / "paper")
     setup_s = time.perf_counter() - t0
@@ -130,7 +130,8 @@ def run_paper(args: argparse.Namespace) -> None:
     print(f"paper scale: VGGT {model.vfm.variant} ({sum(p.numel() for p in model.vfm.parameters()) / 1e6:.0f}M "
           f"frozen, {model.vfm.compute_dtype}), HGFA, J = {cfg.decoder.num_gaussians}, grid {grid.shape}, "
           f"images {pipe.image_size}, trainable {sum(p.numel() for p in trainer.params) / 1e6:.2f}M, "
-          f"setup {setup_s:.0f} s, {args.threads} thread(s), precision {args.paper_precision}")
+          f"setup {setup_s:.0f} s, {args.threads} thread(s), precision {args.paper_precision}, "
+          f"decoder.grad_checkpoint={args.grad_checkpoint}")
     dev = torch.device("cpu")
     for rep in range(args.paper_reps):
         stages = StageTimer()
@@ -174,6 +175,8 @@ def main() -> None:
     p.add_argument("--paper-reps", type=int, default=2)
     p.add_argument("--paper-precision", default="bf16", choices=("fp32", "bf16"),
                    help="autocast of the adapter + decoder (the VFM always runs in bf16)")
+    p.add_argument("--grad-checkpoint", default="true", choices=("true", "false"),
+                   help="decoder.grad_checkpoint for the paper step (recompute the decoder blocks in backward)")
     p.add_argument("--out", default="/tmp/vg3s-bench-train")
     args = p.parse_args()
     import torch

@@ -117,3 +117,28 @@ def test_built_from_a_mapping_with_all_errors_reported() -> None:
     assert GaussianDecoder(node, GRID).cfg.depth_range == [1.0, 15.0]
     with pytest.raises(DecoderConfigError, match="unknown model.decoder keys"):
         GaussianDecoder({**TINY, "num_gausians": 3}, GRID)
+
+
+def test_grad_checkpoint_gives_the_same_outputs_and_gradients_in_training() -> None:
+    """``grad_checkpoint=True`` recomputes the blocks in backward; dropout masks replay, so nothing changes."""
+    rig = surround_rig(2, 2, IMAGE)
+    pyr = _pyramid(2)
+    results = []
+    for flag in (False, True):
+        torch.manual_seed(0)
+        dec = GaussianDecoder(DecoderConfig(**TINY, grad_checkpoint=flag), GRID).train()
+        for block in dec.blocks:
+            torch.nn.init.normal_(block.deformable.weights_fc.weight, std=0.1)
+        levels = [x.clone().requires_grad_() for x in pyr.levels]
+        torch.manual_seed(1)  # same lifter sample and dropout masks for both runs
+        out = dec(FeaturePyramid(levels, pyr.strides), rig, IMAGE)
+        loss = sum(g.means.square().mean() + g.semantics.square().mean() + g.scales.mean() for g in out.gaussians)
+        loss.backward()
+        grads = {n: p.grad.clone() for n, p in dec.named_parameters() if p.grad is not None}  # depth head: no loss
+        results.append((out.final.means.detach(), grads, levels[0].grad.clone()))
+    (m0, g0, l0), (m1, g1, l1) = results
+    torch.testing.assert_close(m1, m0)
+    torch.testing.assert_close(l1, l0)
+    assert g0.keys() == g1.keys() and len(g0) > 20
+    for name in g0:
+        torch.testing.assert_close(g1[name], g0[name], msg=name)

@@ -62,6 +62,10 @@ class DecoderConfig:
         compute_dtype: ``"float32"`` or ``"bfloat16"`` (autocast for the MLPs; the geometry, sampling,
             sparse conv and anchors always stay float32). bf16 measured no faster on CPU at demo or paper
             scale (benchmarks/RESULTS.md), so float32 is the default everywhere.
+        grad_checkpoint: recompute each encoder block's activations during the backward pass
+            (``torch.utils.checkpoint``) instead of keeping all four blocks' in memory: the training
+            forward holds one block's sampling buffers at a time, for about one more forward of compute.
+            Not in the reference (a GPU memory / CPU RAM knob for J = 25,600); results are unchanged.
     """
 
     num_gaussians: int = 25600
@@ -90,6 +94,7 @@ class DecoderConfig:
     fps_subsets: int = 1
     depth_loss_weight: float = 1.0
     compute_dtype: str = "float32"
+    grad_checkpoint: bool = False
     scales: ClassVar[dict[str, dict[str, Any]]] = {
         "demo": {"num_gaussians": 1600, "num_random": 400, "dim": 64, "ffn_dim": 256},
     }

@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from vg3s.interfaces import ContractError, FeaturePyramid, GaussianSet, VoxelGrid
 
@@ -118,8 +119,13 @@ class GaussianDecoder(nn.Module):
         feature = anchor.new_zeros(*anchor.shape[:2], self.cfg.dim)
         embed = self.anchor_encoder(anchor)
         outputs = []
+        recompute = self.cfg.grad_checkpoint and self.training and torch.is_grad_enabled()
         for i, block in enumerate(self.blocks):
-            feature, anchor = block(feature, anchor, embed, pyramid.levels, lidar2img, image_size)
+            if recompute:  # the RNG state is replayed, so dropout masks match the plain forward
+                feature, anchor = checkpoint(block, feature, anchor, embed, pyramid.levels, lidar2img, image_size,
+                                             use_reentrant=False)
+            else:
+                feature, anchor = block(feature, anchor, embed, pyramid.levels, lidar2img, image_size)
             outputs.append(self.space.gaussians(anchor))
             if i + 1 < len(self.blocks):
                 embed = self.anchor_encoder(anchor)
