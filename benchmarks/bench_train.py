@@ -159,7 +159,7 @@ def run_paper(args: argparse.Namespace) -> None:
         tick("clip + AdamW + schedule", t)
         total = sum(stages.times.values())
         cpu = time.process_time() - cpu0
-        print(f"\nrep {rep}: total {total:.1f} s wall ({cpu:.1f} s CPU), loss {float(terms['loss']):.3f}")
+        print(f"\nrep {rep}: total {total:.1f} s wall ({cpu:.1f} s CPU), loss {float(terms['loss'].detach()):.3f}")
         for name, s in stages.times.items():
             print(f"  {name:<28} {s:7.2f} s  {100 * s / total:5.1f} %")
     print(f"peak RSS {peak_rss_gib():.2f} GiB (targets: <= 30 s per step, <= 16 GiB)")

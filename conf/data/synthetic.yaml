@@ -15,7 +15,7 @@ flip: false
 num_workers: 0
 synthetic:
   num_train: 48
-  num_val: 12
+  num_val: 24
   frames_per_scene: 4
   seed: 0
   native_size: [144, 256]

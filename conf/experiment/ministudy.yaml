@@ -7,6 +7,9 @@
 # Rows are keyed by the pipeline: gaussianformer2, vggt_random_hgfa, dinov2_hgfa, vggt_hgfa.
 defaults:
   - /pipeline: vggt_hgfa
+train:
+  epochs: 4            # half the demo schedule (192 steps): the 12 jobs take ~35 min on 2 cores with
+                       # +launcher=joblib and OMP_NUM_THREADS=1 (benchmarks/RESULTS.md)
 report:
   table: ministudy
   row: ${hydra:runtime.choices.pipeline}

@@ -141,3 +141,47 @@ def test_labels_are_surfaces_and_cameras_sit_in_free_space():
             centre = (scene.ego2world(f) @ cam.cam2ego)[:3, 3]
             idx = np.floor((centre - scene.world.lower) / scene.world.voxel_size).astype(int)
             assert scene.world.labels[tuple(idx)] == 17
+
+
+def test_ground_relief_beyond_the_street_flat_under_the_ego_and_closed():
+    """The ground rises and falls beyond the street corridor, stays at z = 0 where the ego drives, and every
+    step of a slope is a closed face (a camera cannot look under a raised column)."""
+    tops = []
+    for index in range(6):
+        scene = _scene(index=index, frames=1)
+        w = scene.world
+        top = w.ground_top
+        assert top is not None and top.shape == w.labels.shape[:2]
+        base = int(np.floor(-w.lower[2] / w.voxel_size - 0.5))  # the layer just below z = 0
+        ego = np.floor((scene.ego_positions[0, :2] - w.lower[:2]) / w.voxel_size).astype(int)
+        assert (top[ego[0] - 3:ego[0] + 4, ego[1] - 1:ego[1] + 2] == base).all()
+        occ = w.labels != 17
+        above = np.arange(occ.shape[2]) > top[..., None]
+        bare = ~(occ & above).any(axis=2)  # columns with nothing standing on them (objects may hollow a step)
+        for axis in (0, 1):
+            lo_top = np.minimum(top, np.roll(top, 1, axis=axis))  # the lower of two neighbouring tops
+            for i, j in zip(*np.nonzero(top > lo_top)):
+                if (axis == 0 and i == 0) or (axis == 1 and j == 0) or not bare[i, j]:
+                    continue
+                assert occ[i, j, lo_top[i, j] + 1:top[i, j] + 1].all(), f"scene {index}: open step at {(i, j)}"
+        tops.append(top - base)
+    rel = np.concatenate([t.ravel() for t in tops])
+    assert (rel > 0).mean() > 0.1 and (rel < 0).mean() > 0.02  # embankments and cuttings both occur
+    assert rel.max() <= 3 and rel.min() >= -2  # MAX_RISE / MAX_DROP at 1 m voxels
+
+
+def test_a_cliff_in_the_relief_is_a_closed_wall():
+    """A 3-voxel step: the higher column is filled down to just above the lower one's top."""
+    from vg3s.data.world import _Builder
+
+    b = _Builder(np.array([0.0, 0.0, -3.0]), (4, 3, 8), 1.0, np.random.default_rng(0))  # ground layer 2
+    relief = np.zeros((4, 3), dtype=int)
+    relief[2:] = 3
+    b.set_relief(relief)
+    b.ground(np.ones((4, 3), dtype=bool), 14)
+    occ = b.labels != 17
+    g = b.ground_k
+    assert occ[:2, :, g].all() and not occ[:2, :, g + 1:].any()  # the low side: one surface layer
+    assert occ[2, :, g + 1:g + 4].all() and not occ[2, :, :g + 1].any()  # the wall: from above the low top up
+    assert occ[3, :, g + 3].all() and not occ[3, :, :g + 3].any()  # behind the wall: only the top
+    assert b.base(2.5, 1.5, 0.0) == 3.0 and b.base(1.9, 1.5, 1.0) == 0.0  # objects take the lowest column

@@ -11,7 +11,7 @@ import torch
 
 from vg3s import weights as W
 from vg3s.data.render import render_view
-from vg3s.data.synthetic import scene_seed
+from vg3s.data.synthetic import GENERATOR_VERSION, scene_seed
 from vg3s.data.world import generate_scene
 from vg3s.vfm.checkpoint import read_state_dict
 from vg3s.vfm.pretrain import cli, loop
@@ -140,6 +140,7 @@ def test_cli_trains_exports_and_the_loss_falls(tmp_path, cache, family):
     entry = W.entry(family, "tiny", weights_dir=shipped)
     assert entry["command"] == "python -m vg3s pretrain " + " ".join(argv)
     assert entry["steps"] == 8 and entry["seeds"]["scene_seed"] == PRETRAIN_SEED
+    assert entry["generator_version"] == GENERATOR_VERSION
     assert entry["final_losses"]["loss"] == pytest.approx(hist[-1]["loss"], rel=1e-4)
     assert W.default_weights(family, "tiny", weights_dir=shipped) == str(shipped / entry["file"])
     assert W.sha256_of(shipped / entry["file"]) == W.sha256_of(path)

@@ -42,7 +42,7 @@ class SyntheticConfig:
     """
 
     num_train: int = 48
-    num_val: int = 12
+    num_val: int = 24
     frames_per_scene: int = 4
     seed: int = 0
     native_size: list[int] = field(default_factory=lambda: [144, 256])

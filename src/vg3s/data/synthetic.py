@@ -35,7 +35,7 @@ __all__ = ["GENERATOR_VERSION", "SplitSpec", "generate_split", "generate_dataset
            "cache_key", "scene_seed", "render_frame"]
 
 #: bump when the generator's output changes, so caches are rebuilt
-GENERATOR_VERSION = 3
+GENERATOR_VERSION = 4
 _BASE_TIME_US = 1_533_000_000_000_000  # a nuScenes-era timestamp; keyframes 0.5 s apart
 
 

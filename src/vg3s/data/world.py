@@ -5,7 +5,12 @@ optional cross street, median and back streets) with sidewalks, other-flat patch
 park trees and bushes, rows of buildings, poles and walls (manmade), street trees and hedges
 (vegetation), vehicles in lanes and parked at the kerb with headings (car, truck, bus, trailer,
 construction vehicle), pedestrians, bicycles and motorcycles on sidewalks, and a road work zone with
-barriers and traffic cones. The ego drives along its lane for ``frames`` key frames. Like
+barriers and traffic cones. The ground has relief: the street is level where the ego drives and
+climbs or descends ahead and behind, and beyond the street corridor (road, sidewalks, grass strip)
+each side rises or falls with its own slope (an embankment, a hillside or a cutting; at most
+:data:`MAX_RISE` up or :data:`MAX_DROP` down), so the height of the ground is something the cameras
+must show rather than a fixed layer a per-voxel prior gets for free; objects stand on the local
+ground. The ego drives along its lane for ``frames`` key frames. Like
 SurroundOcc's voxelised surface meshes, the labels are surfaces: voxels enclosed on all six sides
 (building and crown interiors) are empty.
 
@@ -39,6 +44,10 @@ SKY_MARGIN = 10.0
 #: horizontal world margin beyond the union of the key frames' grids
 SIDE_MARGIN = 8.0
 FRAME_STEP = 4.0  # metres the ego drives between key frames (0.5 s at ~8 m/s)
+#: ground relief: side slopes beyond the street corridor, street grades, height limits (metres)
+SLOPE_RANGE = (-0.15, 0.3)
+GRADE_RANGE = (-0.1, 0.1)  # of the street ahead of and behind the stretch the ego drives
+MAX_RISE, MAX_DROP = 3.0, 2.0
 
 # (yaw deg, x, y, z, fx at 1600 px, cx, cy) of a nuScenes rig (values rounded from its calibrations)
 _RIG = (
@@ -67,6 +76,8 @@ class World:
         voxel_size: metres.
         lane_lines: world y of the dashed lane markings painted (by the renderer) on the road along x.
         marking_gap: world x interval without markings (a crossing), or ``None``.
+        ground_top: ``[WX, WY]`` layer index of each column's top ground voxel (the terrain relief), or
+            ``None`` for a flat world.
     """
 
     labels: np.ndarray
@@ -76,6 +87,7 @@ class World:
     voxel_size: float
     lane_lines: tuple[float, ...] = ()
     marking_gap: tuple[float, float] | None = None
+    ground_top: np.ndarray | None = None
 
     def centers(self, idx: np.ndarray) -> np.ndarray:
         return self.lower + (idx + 0.5) * self.voxel_size
@@ -162,12 +174,46 @@ class _Builder:
         self.taken = np.zeros(shape[:2], dtype=bool)
         self.next_id = 1
         self.ground_k = int(np.floor((0.0 - lower[2]) / v - 0.5))  # top ground layer: centre just below z = 0
+        self.relief = np.zeros(shape[:2], dtype=np.int64)  # ground height per column, in whole voxels
+        self._floor_k = self.surface_k()  # lowest layer each column's ground fills down to
         self.xs = lower[0] + (np.arange(shape[0]) + 0.5) * v
         self.ys = lower[1] + (np.arange(shape[1]) + 0.5) * v
         self.zs = lower[2] + (np.arange(shape[2]) + 0.5) * v
 
+    def surface_k(self) -> np.ndarray:
+        """``[WX, WY]`` layer index of each column's top ground voxel."""
+        return self.ground_k + self.relief
+
     def ground(self, mask_xy: np.ndarray, label: int) -> None:
-        self.labels[:, :, self.ground_k][mask_xy] = label
+        """Label the top ground voxel of the masked columns (and the step faces below it)."""
+        top = self.surface_k()
+        i, j = np.nonzero(mask_xy)
+        for k in range(int(self._floor_k.min()), int(top.max()) + 1):
+            sel = (self._floor_k[i, j] <= k) & (k <= top[i, j])
+            self.labels[i[sel], j[sel], k] = label
+
+    def set_relief(self, relief: np.ndarray) -> None:
+        """Raise / lower the ground by ``relief [WX, WY]`` voxels (before anything is painted).
+
+        Each column is filled down to one layer above the lowest top of its four neighbours, so the steps
+        of a slope are closed faces (no ray can pass under a raised column from a lower one).
+        """
+        self.relief = relief.astype(np.int64)
+        top = self.surface_k()
+        pad = np.pad(top, 1, mode="edge")
+        lowest = np.minimum.reduce([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]])
+        self._floor_k = np.minimum(top, lowest + 1)
+
+    def base(self, cx: float, cy: float, r: float = 0.0) -> float:
+        """Ground height (m, relative to the street) under a footprint of radius ``r`` around ``(cx, cy)``:
+        the lowest column, so that objects on a slope stand on (or sink into) it and never float."""
+        i0, i1 = (int(np.floor((c - self.lower[0]) / self.v)) for c in (cx - r, cx + r))
+        j0, j1 = (int(np.floor((c - self.lower[1]) / self.v)) for c in (cy - r, cy + r))
+        i0, i1 = np.clip([i0, i1 + 1], 0, self.shape[0])
+        j0, j1 = np.clip([j0, j1 + 1], 0, self.shape[1])
+        if i0 >= i1 or j0 >= j1:
+            return 0.0
+        return float(self.relief[i0:i1, j0:j1].min()) * self.v
 
     def xy_mask(self, fn) -> np.ndarray:
         x, y = np.meshgrid(self.xs, self.ys, indexing="ij")
@@ -177,18 +223,23 @@ class _Builder:
         i0, i1 = (int(np.floor((c - self.lower[0]) / self.v)) for c in (cx - r, cx + r))
         j0, j1 = (int(np.floor((c - self.lower[1]) / self.v)) for c in (cy - r, cy + r))
         k0, k1 = (int(np.floor((c - self.lower[2]) / self.v)) for c in (z0, z1))
-        i0, j0, k0 = max(i0, 0), max(j0, 0), max(k0, self.ground_k + 1)
-        i1, j1, k1 = min(i1 + 1, self.shape[0]), min(j1 + 1, self.shape[1]), min(k1 + 1, self.shape[2])
+        i0, j0 = max(i0, 0), max(j0, 0)
+        i1, j1 = min(i1 + 1, self.shape[0]), min(j1 + 1, self.shape[1])
+        low = int(self.relief[i0:i1, j0:j1].min()) if i0 < i1 and j0 < j1 else 0
+        k0, k1 = max(k0, self.ground_k + 1 + low), min(k1 + 1, self.shape[2])  # never below the lowest ground
         return slice(i0, i1), slice(j0, j1), slice(k0, k1)
 
     def box(self, cx: float, cy: float, yaw: float, length: float, width: float, z0: float, z1: float,
             label: int, inst: int, check: bool = False, floor: bool = False) -> bool:
         """Oriented box; voxels whose centre lies inside (half extents at least half a voxel).
 
-        ``floor`` gives the ground voxels under the footprint the box's label (a building's slab), so the
-        hollowed building is a closed shell standing on it.
+        ``z0`` / ``z1`` are heights above the lowest ground under the footprint (:meth:`base`). ``floor``
+        gives the ground voxels under the footprint the box's label (a building's slab), so the hollowed
+        building is a closed shell standing on it.
         """
         hl, hw = max(length / 2, self.v / 2), max(width / 2, self.v / 2)
+        off = self.base(cx, cy, np.hypot(hl, hw))
+        z0, z1 = z0 + off, z1 + off
         si, sj, sk = self._window(cx, cy, np.hypot(hl, hw), z0, max(z1, z0 + self.v / 2))
         x, y = np.meshgrid(self.xs[si] - cx, self.ys[sj] - cy, indexing="ij")
         c, s = np.cos(yaw), np.sin(yaw)
@@ -202,11 +253,15 @@ class _Builder:
         self.labels[si, sj, sk][m] = label
         self.instance[si, sj, sk][m] = inst
         if floor:
-            self.labels[si, sj, self.ground_k][foot] = label
+            ii, jj = np.nonzero(foot)
+            ii, jj = ii + si.start, jj + sj.start
+            self.labels[ii, jj, self.surface_k()[ii, jj]] = label
         return True
 
     def ellipsoid(self, cx: float, cy: float, cz: float, rx: float, rz: float, label: int, inst: int) -> None:
+        """Ellipsoid centred ``cz`` above the ground at its centre column."""
         rx, rz = max(rx, self.v / 2), max(rz, self.v / 2)
+        cz = cz + self.base(cx, cy)
         si, sj, sk = self._window(cx, cy, rx, cz - rz, cz + rz)
         x, y, z = np.meshgrid(self.xs[si] - cx, self.ys[sj] - cy, self.zs[sk] - cz, indexing="ij")
         m = (x / rx) ** 2 + (y / rx) ** 2 + (z / rz) ** 2 <= 1.0
@@ -325,6 +380,7 @@ def generate_scene(seed: int, index: int, pc_range: tuple[float, ...], voxel_siz
     road_r, road_l = -lane / 2 - rng.uniform(0.0, 2.5), lane / 2 + lanes_left * lane  # right: a parking lane
     walk = rng.uniform(2.0, 3.5)
     grass = rng.uniform(1.0, 3.0)
+    b.set_relief(_relief(b, rng, road_l + walk + grass, road_r - walk - grass, (ego[0, 0] - 6.0, ego[-1, 0] + 10.0)))
     b.ground(np.ones(shape[:2], dtype=bool), _L["terrain"])
     b.ground(b.xy_mask(lambda x, y: (y > road_r - walk) & (y < road_l + walk)), _L["sidewalk"])
     b.ground(b.xy_mask(lambda x, y: (y > road_r) & (y < road_l)), _L["driveable_surface"])
@@ -424,7 +480,7 @@ def generate_scene(seed: int, index: int, pc_range: tuple[float, ...], voxel_siz
                           b.new_id(), check=True)
             x += rng.uniform(6, 11)
     # park trees on the remaining open terrain
-    terrain = b.labels[:, :, b.ground_k] == _L["terrain"]
+    terrain = np.take_along_axis(b.labels, b.surface_k()[..., None], axis=2)[..., 0] == _L["terrain"]
     for _ in range(int(rng.poisson(0.03 * terrain.sum() * v * v))):
         i, j = int(rng.integers(shape[0])), int(rng.integers(shape[1]))
         if terrain[i, j] and not b.taken[i, j]:
@@ -447,7 +503,8 @@ def generate_scene(seed: int, index: int, pc_range: tuple[float, ...], voxel_siz
     labels = _hollow(b.labels)
     noise = _noise_mask(labels, rng)
     lines = tuple(lane / 2 + k * lane for k in range(lanes_left))
-    world = World(labels, noise, b.instance, lo, v, lines, (cx - cw / 2, cx + cw / 2) if cross else None)
+    world = World(labels, noise, b.instance, lo, v, lines, (cx - cw / 2, cx + cw / 2) if cross else None,
+                  b.surface_k())
     yaw_g = rng.uniform(-np.pi, np.pi)
     w2g = np.eye(4)
     w2g[:3, :3] = yaw_matrix(yaw_g)
@@ -456,6 +513,27 @@ def generate_scene(seed: int, index: int, pc_range: tuple[float, ...], voxel_siz
     sun = np.array([0.5 * np.cos(az), 0.5 * np.sin(az), 0.866], dtype=np.float32)
     return Scene(f"synth{seed:04d}{index:06d}", world, nuscenes_rig(native_size, rng), lidar2ego, ego, w2g,
                  (int(native_size[0]), int(native_size[1])), sun)
+
+
+def _relief(b: _Builder, rng: np.random.Generator, edge_l: float, edge_r: float,
+            drive: tuple[float, float]) -> np.ndarray:
+    """Ground height in voxels ``[WX, WY]``, clipped to ``[-MAX_DROP, MAX_RISE]``.
+
+    The street is level where the ego drives (``drive``, its x range, plus a few metres) and then climbs
+    or descends with a grade of its own ahead and behind (:data:`GRADE_RANGE`; the ego stays level, so
+    this is a change of grade the front and back cameras see); beyond each edge of the street corridor
+    ``edge_r < y < edge_l`` the ground has a side slope of its own (:data:`SLOPE_RANGE`), waving gently
+    along the street."""
+    x, y = b.xy_mask(lambda x, y: (x, y))
+    ahead, behind = drive[1] + rng.uniform(2.0, 10.0), drive[0] - rng.uniform(2.0, 10.0)
+    height = (rng.uniform(*GRADE_RANGE) * np.maximum(x - ahead, 0.0)
+              + rng.uniform(*GRADE_RANGE) * np.maximum(behind - x, 0.0))
+    for sgn, edge in ((1, edge_l), (-1, edge_r)):
+        slope = rng.uniform(*SLOPE_RANGE)
+        wave = 1.0 + 0.4 * np.sin(2 * np.pi * x / rng.uniform(40.0, 80.0) + rng.uniform(0, 2 * np.pi))
+        dist = np.maximum(sgn * (y - edge), 0.0)
+        height += slope * wave * dist
+    return np.round(np.clip(height, -MAX_DROP, MAX_RISE) / b.v)
 
 
 def _tree(b: _Builder, x: float, y: float, radius: float, check: bool) -> bool:

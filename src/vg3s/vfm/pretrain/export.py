@@ -7,7 +7,7 @@ strict loader as an official checkpoint (:func:`vg3s.vfm.checkpoint.load_weights
 
 :func:`ship` copies an exported file into a weights directory (by default the package's
 ``vg3s/weights/``) and records it in that directory's ``manifest.json`` with its sha256, the exact
-command, the seeds, the steps, the final losses and the date.
+command, the seeds, the synthetic generator's version, the steps, the final losses and the date.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from typing import Any
 
 import torch
 
+from vg3s.data.synthetic import GENERATOR_VERSION
 from vg3s.fileio import atomic_path, atomic_write_text
 from vg3s.interfaces import VFM
 from vg3s.weights import MANIFEST_NAME, WEIGHTS_DIR, sha256_of
@@ -58,7 +59,7 @@ def ship(backbone: str | Path, *, family: str, variant: str, objective: str, com
         tmp.chmod(0o644)  # package data: readable by everyone (the temporary file is created 0600)
     entry = {"family": family, "variant": variant, "objective": objective, "file": name,
              "sha256": sha256_of(weights_dir / name), "bytes": (weights_dir / name).stat().st_size,
-             "command": command, "seeds": seeds, "steps": int(steps),
+             "command": command, "seeds": seeds, "generator_version": GENERATOR_VERSION, "steps": int(steps),
              "final_losses": {k: round(float(v), 5) for k, v in final_losses.items()},
              "wall_s": round(float(wall_s), 1), "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d")}
     path = weights_dir / MANIFEST_NAME
