@@ -204,30 +204,31 @@ class _Builder:
         lowest = np.minimum.reduce([pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:]])
         self._floor_k = np.minimum(top, lowest + 1)
 
+    def _columns(self, cx: float, cy: float, r: float) -> tuple[slice, slice]:
+        """The lattice columns within ``r`` of ``(cx, cy)`` along x and y, clipped to the world."""
+        i0, i1 = (int(np.floor((c - self.lower[0]) / self.v)) for c in (cx - r, cx + r))
+        j0, j1 = (int(np.floor((c - self.lower[1]) / self.v)) for c in (cy - r, cy + r))
+        return slice(max(i0, 0), min(i1 + 1, self.shape[0])), slice(max(j0, 0), min(j1 + 1, self.shape[1]))
+
+    def _lowest(self, si: slice, sj: slice) -> int:
+        """Lowest relief (voxels) over the columns ``si, sj``; 0 outside the world."""
+        cols = self.relief[si, sj]
+        return int(cols.min()) if cols.size else 0
+
     def base(self, cx: float, cy: float, r: float = 0.0) -> float:
         """Ground height (m, relative to the street) under a footprint of radius ``r`` around ``(cx, cy)``:
         the lowest column, so that objects on a slope stand on (or sink into) it and never float."""
-        i0, i1 = (int(np.floor((c - self.lower[0]) / self.v)) for c in (cx - r, cx + r))
-        j0, j1 = (int(np.floor((c - self.lower[1]) / self.v)) for c in (cy - r, cy + r))
-        i0, i1 = np.clip([i0, i1 + 1], 0, self.shape[0])
-        j0, j1 = np.clip([j0, j1 + 1], 0, self.shape[1])
-        if i0 >= i1 or j0 >= j1:
-            return 0.0
-        return float(self.relief[i0:i1, j0:j1].min()) * self.v
+        return self._lowest(*self._columns(cx, cy, r)) * self.v
 
     def xy_mask(self, fn) -> np.ndarray:
         x, y = np.meshgrid(self.xs, self.ys, indexing="ij")
         return fn(x, y)
 
     def _window(self, cx: float, cy: float, r: float, z0: float, z1: float):
-        i0, i1 = (int(np.floor((c - self.lower[0]) / self.v)) for c in (cx - r, cx + r))
-        j0, j1 = (int(np.floor((c - self.lower[1]) / self.v)) for c in (cy - r, cy + r))
+        si, sj = self._columns(cx, cy, r)
         k0, k1 = (int(np.floor((c - self.lower[2]) / self.v)) for c in (z0, z1))
-        i0, j0 = max(i0, 0), max(j0, 0)
-        i1, j1 = min(i1 + 1, self.shape[0]), min(j1 + 1, self.shape[1])
-        low = int(self.relief[i0:i1, j0:j1].min()) if i0 < i1 and j0 < j1 else 0
-        k0, k1 = max(k0, self.ground_k + 1 + low), min(k1 + 1, self.shape[2])  # never below the lowest ground
-        return slice(i0, i1), slice(j0, j1), slice(k0, k1)
+        k0 = max(k0, self.ground_k + 1 + self._lowest(si, sj))  # never into the lowest ground below
+        return si, sj, slice(k0, min(k1 + 1, self.shape[2]))
 
     def box(self, cx: float, cy: float, yaw: float, length: float, width: float, z0: float, z1: float,
             label: int, inst: int, check: bool = False, floor: bool = False) -> bool:
