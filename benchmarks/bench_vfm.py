@@ -22,7 +22,7 @@ peak-RSS counter (``/proc/self/clear_refs``), runs one warm-up forward (oneDNN k
 included), "wall" the best wall time and "cpu" the matching process CPU time / threads. The machine is
 shared, so the load average is printed with the results: wall times grow with it, CPU times much less.
 
-Run ``python benchmarks/bench_vfm.py`` (paper inputs take ~15 minutes on 2 cores) or ``--only demo``.
+Run ``python benchmarks/bench_vfm.py`` (paper inputs take ~10 minutes on 2 idle cores) or ``--only demo``.
 The issue's target: VGGT at the paper input <= 16 s and <= 6 GB in bf16 on 2 cores.
 """
 
@@ -106,7 +106,8 @@ def main() -> None:
     ap.add_argument("--only", choices=("demo", "paper"), help="run one input scale only")
     ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES))
     ap.add_argument("--reference", choices=("autocast", "fp32"), default="autocast")
-    ap.add_argument("--reps", type=int, default=0, help="timed forwards per case (default: demo 10, paper 1)")
+    ap.add_argument("--reps", type=int, default=0,
+                    help="timed forwards per case (default: demo 10, paper 1; RESULTS.md uses 3)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--case", nargs=3, metavar=("FAMILY", "SCALE", "MODE"), help=argparse.SUPPRESS)
     args = ap.parse_args()
