@@ -2,8 +2,10 @@
 
 Measures, each against a simple reference run in the same process:
 
-* deformable sampling: valid-pairs ``grid_sample`` (``aggregate``) vs sampling every camera densely;
-* sparse conv: the rulebook SubMConv3d vs a dense ``Conv3d`` over the whole voxel grid;
+* deformable sampling: valid pairs (``aggregate``, compiled kernel and PyTorch) vs ``grid_sample`` of every
+  camera with dense weights;
+* sparse conv: the rulebook SubMConv3d (compiled kernel and PyTorch) vs a dense ``Conv3d`` over the grid;
+* one encoder block at paper scale, forward + backward: compiled kernels vs the PyTorch paths;
 * FPS: exact vs ``fps_subsets=8``;
 * the full decoder: demo-scale forward + backward in float32 and bfloat16, paper-scale forward.
 
@@ -63,15 +65,16 @@ def bench_sampling() -> None:
             out = out + torch.einsum("bsgdap,baspg->bagd", smp.view(b, s, g, d // g, a, p), wd[..., lvl, :])
         return out.reshape(b, a, d)
 
-    def ours() -> torch.Tensor:
+    def ours(backend: str) -> torch.Tensor:
         pr = Pairs.from_projection(uv, valid)  # include building the pair list in the timing
-        return aggregate(levels, pr, w, a)
+        return aggregate(levels, pr, w, a, backend)
 
-    diff = (ours() - dense()).abs().max().item()
-    t_ours = best(lambda: ours().square().sum().backward())
     t_ref = best(lambda: dense().square().sum().backward())
-    print(f"sampling fwd+bwd (A={a}, S={s}, P={p}, D={d}): valid-pairs {t_ours * 1e3:.1f} ms, dense all-camera "
-          f"{t_ref * 1e3:.1f} ms, ratio {t_ref / t_ours:.1f}x, max diff {diff:.1e}")
+    for backend in ("compiled", "torch"):
+        diff = (ours(backend) - dense()).abs().max().item()
+        t = best(lambda backend=backend: ours(backend).square().sum().backward())
+        print(f"sampling fwd+bwd (A={a}, S={s}, P={p}, D={d}): valid pairs, {backend} {t * 1e3:.1f} ms; dense "
+              f"all-camera grid_sample {t_ref * 1e3:.1f} ms, ratio {t_ref / t:.1f}x, max diff {diff:.1e}")
 
 
 def bench_spconv() -> None:
@@ -92,11 +95,37 @@ def bench_spconv() -> None:
         vol = torch.zeros(*grid, c).index_put((xi, yi, zi), x)  # differentiable scatter into the dense grid
         return dense(vol.permute(3, 0, 1, 2)[None])[0][:, xi, yi, zi].t()
 
-    diff = (conv(x, rules) - ref()).abs().max().item()
-    t_ours = best(lambda: conv(x, rules).square().sum().backward())
     t_ref = best(lambda: ref().square().sum().backward(), repeats=1)
-    print(f"sparse conv fwd+bwd ({vox.num_sites} sites in {grid}, C={c}, k={k}): rulebook {t_ours * 1e3:.1f} ms, "
-          f"dense Conv3d {t_ref * 1e3:.1f} ms, ratio {t_ref / t_ours:.1f}x, max diff {diff:.1e}")
+    for backend in ("compiled", "torch"):
+        diff = (conv(x, rules, backend) - ref()).abs().max().item()
+        t = best(lambda backend=backend: conv(x, rules, backend).square().sum().backward())
+        print(f"sparse conv fwd+bwd ({vox.num_sites} sites in {grid}, C={c}, k={k}): rulebook, {backend} "
+              f"{t * 1e3:.1f} ms; dense Conv3d {t_ref * 1e3:.1f} ms, ratio {t_ref / t:.1f}x, max diff {diff:.1e}")
+
+
+def bench_paper_block() -> None:
+    """One encoder block at paper scale, training mode, forward + backward: compiled kernels vs PyTorch."""
+    image, sizes = (294, 518), [(84, 148), (42, 74), (21, 37), (11, 19)]
+    rig = surround_rig(1, 6, image)
+    grid = VoxelGrid((-50.0, -50.0, -5.0, 50.0, 50.0, 3.0), 0.5)
+    torch.manual_seed(0)
+    times = {}
+    for backend in ("compiled", "torch"):
+        torch.manual_seed(0)
+        dec = GaussianDecoder(DecoderConfig(kernel_backend=backend), grid).train()
+        pyr = pyramid(1, 6, 128, sizes, grad=True)
+        with torch.no_grad():
+            anchor, _ = dec.lifter(pyr.levels, rig, image)
+            embed = dec.anchor_encoder(anchor)
+        feature = torch.randn(1, anchor.shape[1], 128, requires_grad=True)
+
+        def step(dec=dec, pyr=pyr, anchor=anchor, embed=embed, feature=feature) -> None:
+            f, a = dec.blocks[0](feature, anchor, embed, pyr.levels, rig, image)
+            (f.square().mean() + a.square().mean()).backward()
+
+        times[backend] = best(step, repeats=2)
+    print(f"encoder block fwd+bwd at paper scale (J=25600, D=128, 6x{image}): compiled {times['compiled']:.2f} s, "
+          f"torch {times['torch']:.2f} s, ratio {times['torch'] / times['compiled']:.1f}x")
 
 
 def bench_fps() -> None:
@@ -167,6 +196,8 @@ def main() -> None:
     print(f"torch {torch.__version__}, {args.threads} threads")
     bench_sampling()
     bench_spconv()
+    if not args.skip_paper:
+        bench_paper_block()
     bench_fps()
     bench_decoder(args.skip_paper)
 

@@ -82,10 +82,11 @@ def test_gatf_weights_sum_to_one_and_depend_on_the_token():
 def test_gatf_is_the_weighted_sum_then_layernorm():
     model = build()
     fusion = model.gatf[1]
-    group = torch.stack(random_tokens(SPEC, batch=1, cameras=2).layers[3:6], dim=2)  # [B, S, M, L, D]
+    layers = random_tokens(SPEC, batch=1, cameras=2).layers[3:6]
+    group = torch.stack(layers, dim=2)  # [B, S, M, L, D]
     w = torch.softmax(fusion.score(group).squeeze(-1), dim=2)  # the same MLP on each layer's tokens
     expect = F.layer_norm((w[..., None] * group).sum(2), (32,), fusion.norm.weight, fusion.norm.bias)
-    torch.testing.assert_close(fusion(group), expect)
+    torch.testing.assert_close(fusion(layers), expect)
 
 
 def test_no_gatf_is_uniform_mean():
@@ -94,7 +95,7 @@ def test_no_gatf_is_uniform_mean():
     for w in model.fusion_weights(tokens):
         torch.testing.assert_close(w, torch.full_like(w, 1 / 3))
     group = torch.stack(tokens.layers[0:3], dim=2)
-    torch.testing.assert_close(model.gatf[0](group), model.gatf[0].norm(group.mean(2)))
+    torch.testing.assert_close(model.gatf[0](tokens.layers[0:3]), model.gatf[0].norm(group.mean(2)))
 
 
 def test_tatr_is_residual_ffn_and_no_tatr_is_identity():
@@ -135,8 +136,14 @@ def test_every_parameter_gets_a_nonzero_gradient():
     model = build().train()
     out = model(random_tokens(SPEC, batch=1, cameras=2))
     sum(x.square().mean() for x in out.levels).backward()
-    zero = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    # the score MLP's last bias shifts all M scores of a token alike, which the softmax over M ignores: its
+    # true gradient is zero (it only ever saw rounding noise)
+    shift = {f"gatf.{k}.score.2.bias" for k in range(4)}
+    zero = [n for n, p in model.named_parameters()
+            if n not in shift and (p.grad is None or not p.grad.abs().sum() > 0)]
     assert not zero
+    for name in shift:
+        assert model.get_parameter(name).grad.abs().max() < 1e-6
 
 
 def test_bf16_autocast_stays_close_to_fp32():

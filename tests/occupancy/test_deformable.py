@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 import torch.nn.functional as F
 
+from vg3s.interfaces import ContractError
+from vg3s.occupancy import kernels
 from vg3s.occupancy.deformable import (
     DeformableAggregation,
     KeyPointGenerator,
     Pairs,
+    _FusedSampling,
     aggregate,
     project_points,
     segment_softmax,
@@ -76,7 +80,8 @@ def test_segment_softmax_equals_dense_masked_softmax() -> None:
     assert torch.allclose(sums[1:][sums[1:] > 0], torch.ones(1)) and torch.equal(sums[0], torch.zeros(g))
 
 
-def test_aggregate_equals_grid_sample_over_all_cameras() -> None:
+@pytest.mark.parametrize("backend", ["compiled", "torch"])
+def test_aggregate_equals_grid_sample_over_all_cameras(backend: str) -> None:
     torch.manual_seed(0)
     b, s, a, p, l, g, d = 2, 3, 6, 4, 2, 2, 8
     levels = [torch.randn(b, s, d, 5, 7, dtype=torch.float64), torch.randn(b, s, d, 3, 4, dtype=torch.float64)]
@@ -84,13 +89,75 @@ def test_aggregate_equals_grid_sample_over_all_cameras() -> None:
     valid = torch.rand(b, s, a, p) < 0.5
     pairs = Pairs.from_projection(uv, valid)
     w = torch.rand(len(pairs.b), l, g, dtype=torch.float64)
-    out = aggregate(levels, pairs, w, a)
+    out = aggregate(levels, pairs, w, a, backend)
     dense_w = torch.zeros(b, a, s, p, l, g, dtype=torch.float64).index_put((pairs.b, pairs.a, pairs.s, pairs.p), w)
     want = torch.zeros(b, a, g, d // g, dtype=torch.float64)
     for lvl, x in enumerate(levels):
         smp = F.grid_sample(x.flatten(0, 1), (2 * uv - 1).view(b * s, a * p, 1, 2), align_corners=False)
         want += torch.einsum("bsgdap,baspg->bagd", smp.view(b, s, g, d // g, a, p), dense_w[..., lvl, :])
     assert torch.allclose(out, want.reshape(b, a, d), atol=1e-10)
+
+
+def _sampling_problem(b: int, s: int, a: int, p: int, g: int, d: int, sizes: list[tuple[int, int]],
+                      dtype: torch.dtype, seed: int):
+    gen = torch.Generator().manual_seed(seed)
+    levels = [torch.randn(b, s, d, h, w, dtype=dtype, generator=gen, requires_grad=True) for h, w in sizes]
+    uv = (torch.rand(b, s, a, p, 2, dtype=dtype, generator=gen) * 1.2 - 0.1).requires_grad_()  # some taps off
+    valid = torch.rand(b, s, a, p, generator=gen) < 0.4
+    w = torch.rand(int(valid.sum()), len(sizes), g, dtype=dtype, generator=gen, requires_grad=True)
+    return levels, uv, valid, w
+
+
+def test_fused_sampling_passes_gradcheck() -> None:
+    levels, uv, valid, w = _sampling_problem(2, 2, 3, 3, 2, 4, [(4, 5), (2, 3)], torch.float64, seed=1)
+    pairs = Pairs.from_projection(uv.detach(), valid)
+    maps = [x.detach().permute(0, 1, 3, 4, 2).flatten(0, 1).contiguous().requires_grad_() for x in levels]
+    img, gid = pairs.b * 2 + pairs.s, pairs.gaussian(3)
+    coords = pairs.uv.clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda c, wt, *m: _FusedSampling.apply(img, gid, 6, c, wt, *m),
+                                    (coords, w.detach().clone().requires_grad_(), *maps))
+
+
+def test_compiled_and_torch_sampling_agree_in_float32() -> None:
+    results = []
+    for backend in ("compiled", "torch"):
+        levels, uv, valid, w = _sampling_problem(1, 6, 400, 13, 4, 64, [(28, 56), (14, 28), (7, 14), (4, 7)],
+                                                 torch.float32, seed=2)
+        out = aggregate(levels, Pairs.from_projection(uv, valid), w, 400, backend)
+        grad = torch.randn(out.shape, generator=torch.Generator().manual_seed(3))
+        results.append((out, *torch.autograd.grad(out, [*levels, uv, w], grad)))
+    for a, b in zip(*results):
+        assert torch.allclose(a.detach(), b.detach(), rtol=1e-4, atol=1e-4 * float(a.detach().abs().max()))
+
+
+def test_compiled_sampling_forward_does_not_depend_on_the_thread_count() -> None:
+    levels, uv, valid, w = _sampling_problem(2, 3, 50, 5, 4, 16, [(9, 15), (5, 8)], torch.float32, seed=4)
+    pairs = Pairs.from_projection(uv.detach(), valid)
+    threads = torch.get_num_threads()
+    try:
+        outs = []
+        for n in (1, 3):
+            torch.set_num_threads(n)
+            outs.append(aggregate([x.detach() for x in levels], pairs, w.detach(), 50, "compiled"))
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(outs[0], outs[1])
+
+
+def test_sampling_falls_back_to_torch_without_a_compiler(monkeypatch: pytest.MonkeyPatch) -> None:
+    levels, uv, valid, w = _sampling_problem(1, 2, 20, 4, 2, 8, [(6, 9)], torch.float32, seed=5)
+    levels, w = [x.detach() for x in levels], w.detach()
+    pairs = Pairs.from_projection(uv.detach(), valid)
+    want = aggregate(levels, pairs, w, 20, "torch")
+    monkeypatch.setattr(kernels, "_STATE", kernels.KernelState())
+    monkeypatch.setenv("CXX", "/nonexistent/c++")
+    monkeypatch.setenv("VG3S_CACHE_DIR", "/nonexistent-dir")
+    with pytest.warns(RuntimeWarning, match="pure-PyTorch"):
+        assert torch.equal(aggregate(levels, pairs, w, 20, "auto"), want)
+    with pytest.raises(ContractError, match="could not be built"):
+        aggregate(levels, pairs, w, 20, "compiled")
+    with pytest.raises(ContractError, match="backend must be one of"):
+        aggregate(levels, pairs, w, 20, "cuda")
 
 
 def test_module_unseen_gaussian_gets_only_the_output_bias() -> None:

@@ -1,10 +1,16 @@
-"""Pure-PyTorch sub-manifold sparse conv: equals a dense Conv3d on the mean-voxelized features."""
+"""Sub-manifold sparse conv (compiled kernel and pure PyTorch): equals a dense Conv3d on the mean-voxelized
+features; the two backends agree in values and gradients."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
-from vg3s.occupancy.sparse_conv import SparseConvEncoder, SubMConv3d, build_rulebook, voxelize
+from vg3s.interfaces import ContractError
+from vg3s.occupancy import kernels
+from vg3s.occupancy.sparse_conv import SparseConvEncoder, SubMConv3d, _CompiledSubMConv, build_rulebook, voxelize
+
+BACKENDS = ("compiled", "torch")
 
 
 def _dense_reference(conv: SubMConv3d, coords: torch.Tensor, feats: torch.Tensor, shape: tuple[int, int, int],
@@ -19,26 +25,91 @@ def _dense_reference(conv: SubMConv3d, coords: torch.Tensor, feats: torch.Tensor
     return dense(vol)[b, :, x, y, z]
 
 
-def test_subm_conv_equals_dense_conv_at_active_sites() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_subm_conv_equals_dense_conv_at_active_sites(backend: str) -> None:
     torch.manual_seed(0)
     shape = (6, 5, 4)
     pts = torch.rand(2, 40, 3) * torch.tensor(shape, dtype=torch.float32)  # includes duplicate voxels
     vox = voxelize(pts, (0.0, 0.0, 0.0), 1.0, shape)
     conv = SubMConv3d(3, 4, 3).double()
     feats = torch.randn(vox.num_sites, 3, dtype=torch.float64)
-    out = conv(feats, build_rulebook(vox, 3))
+    out = conv(feats, build_rulebook(vox, 3), backend)
     assert torch.allclose(out, _dense_reference(conv, vox.coords, feats, shape, 2), atol=1e-10)
 
 
-def test_kernel_five_near_the_grid_border() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_kernel_five_near_the_grid_border(backend: str) -> None:
     torch.manual_seed(1)
     shape = (4, 4, 3)  # smaller than the 5-wide kernel along z
     pts = torch.rand(1, 30, 3) * torch.tensor(shape, dtype=torch.float32)
     vox = voxelize(pts, (0.0, 0.0, 0.0), 1.0, shape)
     conv = SubMConv3d(2, 2, 5).double()
     feats = torch.randn(vox.num_sites, 2, dtype=torch.float64)
-    assert torch.allclose(conv(feats, build_rulebook(vox, 5)), _dense_reference(conv, vox.coords, feats, shape, 1),
-                          atol=1e-10)
+    out = conv(feats, build_rulebook(vox, 5), backend)
+    assert torch.allclose(out, _dense_reference(conv, vox.coords, feats, shape, 1), atol=1e-10)
+
+
+def _random_sites(n_points: int, shape: tuple[int, int, int], seed: int):
+    g = torch.Generator().manual_seed(seed)
+    pts = torch.rand(1, n_points, 3, generator=g) * torch.tensor(shape, dtype=torch.float32)
+    return voxelize(pts, (0.0, 0.0, 0.0), 1.0, shape)
+
+
+def test_compiled_kernel_passes_gradcheck() -> None:
+    vox = _random_sites(25, (4, 4, 3), seed=2)
+    rules = build_rulebook(vox, 3)
+    x = torch.randn(vox.num_sites, 3, dtype=torch.float64, requires_grad=True)
+    kern = torch.randn(27, 3, 5, dtype=torch.float64, requires_grad=True)  # [k^3, C_in, C_out]
+    bias = torch.randn(5, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        lambda x, k, b: _CompiledSubMConv.apply(x, k, b, rules.start, rules.out_rows, rules.in_rows), (x, kern, bias))
+
+
+@pytest.mark.parametrize(("c_in", "c_out"), [(64, 64), (128, 128), (24, 40)])
+def test_compiled_and_torch_backends_agree_in_float32(c_in: int, c_out: int) -> None:
+    # 64 and 128 output channels take the kernel's register-blocked path, 40 its generic one
+    vox = _random_sites(2000, (20, 20, 4), seed=3)
+    rules = build_rulebook(vox, 5)
+    conv = SubMConv3d(c_in, c_out, 5)
+    x = torch.randn(vox.num_sites, c_in, requires_grad=True)
+    grad = torch.randn(vox.num_sites, c_out)
+    results = []
+    for backend in BACKENDS:
+        out = conv(x, rules, backend)
+        results.append((out, *torch.autograd.grad(out, [x, conv.weight, conv.bias], grad)))
+    for a, b in zip(*results):
+        assert torch.allclose(a.detach(), b.detach(), rtol=1e-4, atol=1e-4 * float(a.detach().abs().max()))
+
+
+def test_compiled_forward_does_not_depend_on_the_thread_count() -> None:
+    vox = _random_sites(500, (10, 10, 4), seed=4)
+    rules = build_rulebook(vox, 5)
+    conv = SubMConv3d(16, 16, 5)
+    x = torch.randn(vox.num_sites, 16)
+    threads = torch.get_num_threads()
+    try:
+        outs = []
+        for n in (1, 3):
+            torch.set_num_threads(n)
+            outs.append(conv(x, rules, "compiled"))
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(outs[0], outs[1])
+
+
+def test_without_a_compiler_the_torch_path_runs(monkeypatch: pytest.MonkeyPatch) -> None:
+    vox = _random_sites(100, (6, 6, 3), seed=5)
+    rules = build_rulebook(vox, 3)
+    conv = SubMConv3d(4, 4, 3)
+    x = torch.randn(vox.num_sites, 4)
+    want = conv(x, rules, "torch")
+    monkeypatch.setattr(kernels, "_STATE", kernels.KernelState())
+    monkeypatch.setenv("CXX", "/nonexistent/c++")
+    monkeypatch.setenv("VG3S_CACHE_DIR", "/nonexistent-dir")
+    with pytest.warns(RuntimeWarning, match="pure-PyTorch"):
+        assert torch.equal(conv(x, rules, "auto"), want)
+    with pytest.raises(ContractError, match="could not be built"):
+        conv(x, rules, "compiled")
 
 
 def test_voxelize_clamps_and_pools_duplicates_by_mean() -> None:

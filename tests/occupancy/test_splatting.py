@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from vg3s.interfaces import ContractError, GaussianSet, VoxelGrid
-from vg3s.occupancy import splatting
+from vg3s.occupancy import kernels, splatting
 from vg3s.occupancy.splatting import splat_occupancy
 
 GRID = VoxelGrid((-3.0, -3.0, -1.0, 3.0, 3.0, 1.0), 0.5)  # 12 x 12 x 4
@@ -200,7 +200,7 @@ def test_bad_arguments_raise():
 
 
 def test_missing_compiler_falls_back_with_one_warning(monkeypatch):
-    monkeypatch.setattr(splatting, "_KERNEL", splatting._KernelState())
+    monkeypatch.setattr(kernels, "_STATE", kernels.KernelState())
     monkeypatch.setenv("CXX", "/nonexistent/c++")
     monkeypatch.setenv("VG3S_CACHE_DIR", "/nonexistent-dir")
     gs = random_gaussians(b=1, j=10, seed=2)
@@ -223,7 +223,7 @@ def test_concurrent_builds_share_one_cached_library(tmp_path):
         _, err = p.communicate(timeout=300)
         assert p.returncode == 0, err.decode()
     files = sorted(f.name for f in (tmp_path / "kernels").iterdir())
-    assert len(files) == 1 and files[0].startswith("splat_cpu_") and files[0].endswith(".so")
+    assert len(files) == 1 and files[0].startswith("vg3s_cpu_") and files[0].endswith(".so")
 
 
 def test_autocast_and_empty_sets():

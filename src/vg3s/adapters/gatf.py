@@ -19,6 +19,8 @@ not what the ablation removes; only the adaptive weighting is).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from torch import Tensor, nn
 
@@ -39,16 +41,22 @@ class GroupFusion(nn.Module):
         self.score = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, 1)) if adaptive else None
         self.norm = nn.LayerNorm(dim)
 
-    def weights(self, group: Tensor) -> Tensor:
-        """``group [B, S, M, L, D_V]`` -> per-token layer weights ``omega [B, S, M, L]`` (sum 1 over ``M``)."""
+    def weights(self, layers: Sequence[Tensor]) -> Tensor:
+        """The group's ``M`` layers, each ``[B, S, L, D_V]`` -> per-token weights ``omega [B, S, M, L]`` (sum 1
+        over ``M``)."""
         if self.score is None:
-            return group.new_full(group.shape[:-1], 1.0 / group.shape[2])
+            return layers[0].new_full((*layers[0].shape[:2], len(layers), layers[0].shape[2]), 1.0 / len(layers))
         # softmax in fp32 even under bf16 autocast: the weights must sum to 1 to within rounding
-        return self.score(group).squeeze(-1).float().softmax(dim=2)
+        return torch.stack([self.score(x).squeeze(-1) for x in layers], dim=2).float().softmax(dim=2)
 
-    def forward(self, group: Tensor) -> Tensor:
-        """``group [B, S, M, L, D_V]`` -> fused tokens ``[B, S, L, D_V]``."""
+    def forward(self, layers: Sequence[Tensor]) -> Tensor:
+        """The group's ``M`` layers, each ``[B, S, L, D_V]`` -> fused tokens ``[B, S, L, D_V]``.
+
+        The layers are summed one by one rather than stacked into ``[B, S, M, L, D_V]``: at VGGT-1B's paper
+        input a stacked group is ~57 M values per copy, and the weighted sum over it needs a permuted copy.
+        """
         if self.score is None:
-            return self.norm(group.mean(dim=2))
-        w = self.weights(group).to(group.dtype)
-        return self.norm(torch.einsum("bsml,bsmld->bsld", w, group))
+            return self.norm(sum(layers) / len(layers))
+        w = self.weights(layers)
+        fused = sum(w[:, :, m, :, None].to(x.dtype) * x for m, x in enumerate(layers))
+        return self.norm(fused)

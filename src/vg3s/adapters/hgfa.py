@@ -58,10 +58,10 @@ class HGFA(Adapter):
                       plan.dw_kernel, plan.se_hidden) if plan.lsfp
             else InterpolatedProjection(plan.dim, out_dim, plan.taus[k], plan.grid) for k in k_range)
 
-    def _group(self, tokens: VFMTokens, k: int) -> Tensor:
-        """Layers of group ``k`` stacked: ``[B, S, M, L, D_V]`` (eq. 3)."""
+    def _group(self, tokens: VFMTokens, k: int) -> list[Tensor]:
+        """The ``M`` layers of group ``k`` (eq. 3's ``G_k``), each ``[B, S, L, D_V]``."""
         m = self.plan.layers_per_group
-        return torch.stack(tokens.layers[k * m:(k + 1) * m], dim=2)
+        return list(tokens.layers[k * m:(k + 1) * m])
 
     def forward(self, tokens: VFMTokens) -> FeaturePyramid:
         self.check_tokens(tokens)

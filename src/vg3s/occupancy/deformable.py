@@ -18,15 +18,18 @@ features, the attention weights and the sampling locations (hence the learned ke
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
 from vg3s.interfaces import ContractError
 
 from .anchors import quaternion_to_rotation, safe_sigmoid
+from .kernels import KERNEL_DTYPES, dtype_suffix, load_library, use_compiled
 from .layers import linear_relu_ln
 
 __all__ = ["KeyPointGenerator", "project_points", "Pairs", "segment_softmax", "aggregate", "DeformableAggregation"]
@@ -137,7 +140,8 @@ def segment_softmax(logits: Tensor, keep: Tensor, segment: Tensor, num_segments:
     return (e / torch.where(denom > 0, denom, torch.ones_like(denom))).view(n, l, g)
 
 
-def aggregate(levels: list[Tensor], pairs: Pairs, weights: Tensor, num_gaussians: int) -> Tensor:
+def aggregate(levels: list[Tensor], pairs: Pairs, weights: Tensor, num_gaussians: int,
+              backend: str = "auto") -> Tensor:
     """``sum_{s, l, p} weights * grid_sample(level l of camera s, uv)`` per Gaussian and group.
 
     Args:
@@ -145,12 +149,21 @@ def aggregate(levels: list[Tensor], pairs: Pairs, weights: Tensor, num_gaussians
         pairs: the valid pairs (``n``).
         weights: ``[n, L, G]`` attention weights.
         num_gaussians: ``A``.
+        backend: ``"auto"`` (the fused C++ kernel on CPU when it builds, else PyTorch), ``"compiled"`` or
+            ``"torch"`` (:data:`vg3s.occupancy.kernels.BACKENDS`); both compute the same values and gradients.
 
     Returns:
         ``[B, A, D]``; group ``g`` weights channels ``g * D/G : (g + 1) * D/G``.
     """
-    b, _, d = levels[0].shape[:3]
+    b, s, d = levels[0].shape[:3]
     n, _, g = weights.shape
+    compiled = use_compiled(backend, weights.device, "deformable sampling")
+    if compiled and pairs.uv.dtype in KERNEL_DTYPES and g <= _KERNEL_MAX_GROUPS and n > 0:
+        # channels-last maps: a tap reads D contiguous values; float32 even under autocast
+        maps = [x.to(pairs.uv.dtype).permute(0, 1, 3, 4, 2).flatten(0, 1).contiguous() for x in levels]
+        out = _FusedSampling.apply(pairs.b * s + pairs.s, pairs.gaussian(num_gaussians), b * num_gaussians,
+                                   pairs.uv.contiguous(), weights.to(pairs.uv.dtype).contiguous(), *maps)
+        return out.view(b, num_gaussians, d)
     out = weights.new_zeros(b * num_gaussians, d)
     if n == 0:
         return out.view(b, num_gaussians, d)
@@ -165,6 +178,49 @@ def aggregate(levels: list[Tensor], pairs: Pairs, weights: Tensor, num_gaussians
     return out.index_add_(0, pairs.gaussian(num_gaussians), total).view(b, num_gaussians, d)
 
 
+_KERNEL_MAX_GROUPS = 64  # the kernel's per-tap scratch size
+
+
+class _FusedSampling(torch.autograd.Function):
+    """``csrc/deform_cpu.cpp``: bilinear sampling of every level at every pair, weighted and summed per row.
+
+    Inputs ``img [n]`` (``b * S + s``), ``gid [n]`` (output row), ``rows``, ``uv [n, 2]``, ``weights [n, L, G]``
+    and ``L`` channels-last maps ``[B * S, h, w, D]``, all contiguous CPU of one float dtype; returns
+    ``[rows, D]``. The backward gives ``uv``, ``weights`` and the maps their gradients in one pass.
+    """
+
+    @staticmethod
+    def forward(ctx, img: Tensor, gid: Tensor, rows: int, uv: Tensor, weights: Tensor, *maps: Tensor) -> Tensor:
+        n, num_levels, g = weights.shape
+        d = maps[0].shape[-1]
+        out = uv.new_empty(rows, d)
+        hw = torch.tensor([m.shape[1:3] for m in maps], dtype=torch.int64)
+        fn = getattr(load_library(), f"vg3s_deform_forward_{dtype_suffix(uv)}")
+        fn(n, num_levels, g, d, rows, maps[0].shape[0], hw.data_ptr(), _pointers(maps), img.data_ptr(),
+           gid.data_ptr(), uv.data_ptr(), weights.data_ptr(), out.data_ptr(), torch.get_num_threads())
+        ctx.save_for_backward(img, gid, uv, weights, hw, *maps)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        img, gid, uv, weights, hw, *maps = ctx.saved_tensors
+        n, num_levels, g = weights.shape
+        g_maps = [torch.zeros_like(m) for m in maps]
+        g_uv, g_w = torch.empty_like(uv), torch.empty_like(weights)
+        go = grad_out.to(uv.dtype).contiguous()  # held here: the kernel reads its memory
+        fn = getattr(load_library(), f"vg3s_deform_backward_{dtype_suffix(uv)}")
+        fn(n, num_levels, g, maps[0].shape[-1], grad_out.shape[0], maps[0].shape[0], hw.data_ptr(), _pointers(maps),
+           img.data_ptr(), gid.data_ptr(), uv.data_ptr(), weights.data_ptr(),
+           go.data_ptr(), _pointers(g_maps), g_uv.data_ptr(), g_w.data_ptr(),
+           torch.get_num_threads())
+        return None, None, None, g_uv, g_w, *g_maps
+
+
+def _pointers(tensors: list[Tensor]) -> ctypes.Array:
+    return (ctypes.c_void_p * len(tensors))(*[t.data_ptr() for t in tensors])
+
+
 class DeformableAggregation(nn.Module):
     """Deformable feature aggregation of one block: ``feature [B, A, D] -> [B, A, D]`` (no residual).
 
@@ -176,11 +232,13 @@ class DeformableAggregation(nn.Module):
         attn_drop: training-time probability of masking an attention weight (reference 0.15; kept weights
             are not rescaled, the masked softmax renormalises them).
         fixed_offset, learnable_scale: key-point geometry (0.45, 6.0).
+        backend: of the sampling (:func:`aggregate`).
     """
 
     def __init__(self, dim: int, num_groups: int, num_levels: int, num_learnable: int, attn_drop: float,
-                 fixed_offset: float = 0.45, learnable_scale: float = 6.0) -> None:
+                 fixed_offset: float = 0.45, learnable_scale: float = 6.0, backend: str = "auto") -> None:
         super().__init__()
+        self.backend = backend
         self.num_groups, self.num_levels, self.attn_drop = num_groups, num_levels, attn_drop
         self.keypoints = KeyPointGenerator(dim, num_learnable, fixed_offset, learnable_scale)
         self.num_points = self.keypoints.num_points
@@ -223,5 +281,5 @@ class DeformableAggregation(nn.Module):
             if self.training and self.attn_drop > 0:
                 keep = torch.rand_like(logits) > self.attn_drop
             weights = segment_softmax(logits, keep, pairs.gaussian(a), b * a)
-            sampled = aggregate(levels, pairs, weights, a)
+            sampled = aggregate(levels, pairs, weights, a, self.backend)
         return self.output_proj(sampled)

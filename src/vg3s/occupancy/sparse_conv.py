@@ -20,11 +20,15 @@ the same result.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
+
+from .kernels import KERNEL_DTYPES, dtype_suffix, load_library, use_compiled
 
 __all__ = ["Voxelization", "voxelize", "Rulebook", "build_rulebook", "SubMConv3d", "SparseConvEncoder"]
 
@@ -85,13 +89,19 @@ class Rulebook:
     """Neighbour pairs of a sub-manifold convolution, grouped by kernel offset.
 
     Attributes:
-        out_rows, in_rows: ``[M]`` site pairs, ``in = out + offset``; all pairs of offset ``o`` are contiguous.
+        out_rows, in_rows: ``[M]`` site pairs, ``in = out + offset``; all pairs of offset ``o`` are contiguous
+            and sorted by ``out_rows`` (the compiled kernel relies on both).
         counts: pairs per offset (``k^3`` entries, row-major over the kernel indices ``(i, j, l)``).
     """
 
     out_rows: Tensor
     in_rows: Tensor
     counts: list[int]
+
+    @property
+    def start(self) -> Tensor:
+        """``[k^3 + 1]`` int64 offsets of each kernel offset's first pair (the compiled kernel's index)."""
+        return torch.tensor([0, *itertools.accumulate(self.counts)], dtype=torch.int64)
 
 
 def build_rulebook(vox: Voxelization, kernel_size: int) -> Rulebook:
@@ -132,12 +142,20 @@ class SubMConv3d(nn.Module):
         bound = 1.0 / math.sqrt(self.weight[0].numel())
         nn.init.uniform_(self.bias, -bound, bound)
 
-    def forward(self, x: Tensor, rules: Rulebook) -> Tensor:
-        """``x [N, C_in]`` site features -> ``[N, C_out]``."""
+    def forward(self, x: Tensor, rules: Rulebook, backend: str = "auto") -> Tensor:
+        """``x [N, C_in]`` site features -> ``[N, C_out]``.
+
+        ``backend``: :data:`vg3s.occupancy.kernels.BACKENDS`; the compiled kernel (float32 / float64 CPU)
+        and the PyTorch path compute the same values and gradients.
+        """
         # the weight dtype (float32) even under autocast: the k^3 per-offset matmuls are small, and on CPU a
         # bf16 matmul of ~13 x 64 x 64 costs ~45 us of fixed overhead against ~2 us in float32
         with torch.autocast(x.device.type, enabled=False):
             x = x.to(self.weight.dtype)
+            if use_compiled(backend, x.device, "SubMConv3d") and x.dtype in KERNEL_DTYPES:
+                kernels = self.weight.flatten(2).permute(2, 1, 0).contiguous()  # [k^3, C_in, C_out]
+                return _CompiledSubMConv.apply(x.contiguous(), kernels, self.bias, rules.start, rules.out_rows,
+                                               rules.in_rows)
             # unbind (not kernels[o]) so the backward stacks the k^3 kernel grads in one op
             kernels = self.weight.flatten(2).permute(2, 1, 0).contiguous().unbind(0)  # k^3 x [C_in, C_out]
             gathered = x[rules.in_rows].split(rules.counts)
@@ -145,6 +163,46 @@ class SubMConv3d(nn.Module):
             contrib = torch.cat(parts)  # never empty: every site is its own centre neighbour
             out = self.bias.expand(x.shape[0], -1).clone()
             return out.index_add_(0, rules.out_rows, contrib)
+
+
+class _CompiledSubMConv(torch.autograd.Function):
+    """``csrc/spconv_cpu.cpp``: ``out[o] = bias + sum x[i] @ W[k]`` over the rulebook, never storing the
+    gathered ``[M, C]`` matrices; the backward saves only ``x`` (the PyTorch path keeps ``[M, C]`` per layer).
+
+    Inputs: ``x [N, C_in]``, ``kernels [k^3, C_in, C_out]``, ``bias [C_out]`` and the rulebook's ``start``,
+    ``out_rows``, ``in_rows``; all contiguous CPU, one float dtype.
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, kernels: Tensor, bias: Tensor, start: Tensor, out_rows: Tensor,
+                in_rows: Tensor) -> Tensor:
+        lib = load_library()
+        k, cin, cout = kernels.shape
+        out = bias.to(x.dtype).expand(x.shape[0], cout).contiguous()
+        getattr(lib, f"vg3s_spconv_apply_{dtype_suffix(x)}")(
+            x.shape[0], cin, cout, k, start.data_ptr(), out_rows.data_ptr(), in_rows.data_ptr(), x.data_ptr(),
+            kernels.data_ptr(), out.data_ptr(), torch.get_num_threads())
+        ctx.save_for_backward(x, kernels, start, out_rows, in_rows)
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        x, kernels, start, out_rows, in_rows = ctx.saved_tensors
+        lib = load_library()
+        k, cin, cout = kernels.shape
+        go = grad_out.to(x.dtype).contiguous()
+        # the rulebook is symmetric: the input gradient is the same gather-multiply with W[k^3 - 1 - k]^T
+        flipped = kernels.flip(0).transpose(1, 2).contiguous()  # [k^3, C_out, C_in]
+        g_x = torch.zeros_like(x)
+        getattr(lib, f"vg3s_spconv_apply_{dtype_suffix(x)}")(
+            x.shape[0], cout, cin, k, start.data_ptr(), out_rows.data_ptr(), in_rows.data_ptr(), go.data_ptr(),
+            flipped.data_ptr(), g_x.data_ptr(), torch.get_num_threads())
+        g_k = torch.empty_like(kernels)
+        getattr(lib, f"vg3s_spconv_weight_grad_{dtype_suffix(x)}")(
+            cin, cout, k, start.data_ptr(), out_rows.data_ptr(), in_rows.data_ptr(), x.data_ptr(), go.data_ptr(),
+            g_k.data_ptr(), torch.get_num_threads())
+        return g_x, g_k, go.sum(0).to(grad_out.dtype), None, None, None
 
 
 class SparseConvEncoder(nn.Module):
@@ -156,11 +214,13 @@ class SparseConvEncoder(nn.Module):
         voxel_size: voxel edge (reference 1.0 m).
         kernel_size: (5).
         layers: (3).
+        backend: of the convolutions, :data:`vg3s.occupancy.kernels.BACKENDS`.
     """
 
     def __init__(self, dim: int, pc_range: tuple[float, ...], voxel_size: float, kernel_size: int = 5,
-                 layers: int = 3) -> None:
+                 layers: int = 3, backend: str = "auto") -> None:
         super().__init__()
+        self.backend = backend
         self.lower = tuple(float(v) for v in pc_range[:3])
         self.voxel_size = float(voxel_size)
         self.shape = tuple(max(1, math.ceil((pc_range[a + 3] - pc_range[a]) / voxel_size - 1e-6)) for a in range(3))
@@ -176,5 +236,5 @@ class SparseConvEncoder(nn.Module):
         rules = build_rulebook(vox, self.kernel_size)
         x = vox.pool(feature.reshape(b * j, d))
         for conv, norm in zip(self.convs, self.norms):
-            x = torch.relu(norm(conv(x, rules)))
+            x = torch.relu(norm(conv(x, rules, self.backend)))
         return self.output_proj(x[vox.inverse]).view(b, j, d)

@@ -21,7 +21,8 @@ Two interchangeable backends compute the same thing without ever storing Gaussia
 backward recomputes them), so memory is ``O(voxels + Gaussians)``:
 
 * ``"compiled"``: a C++ kernel (``csrc/splat_cpu.cpp``) built on first use with the system compiler into
-  ``$VG3S_CACHE_DIR`` (default ``~/.cache/vg3s``) and loaded with ctypes; float32 and float64, CPU only.
+  ``$VG3S_CACHE_DIR`` (default ``~/.cache/vg3s``) and loaded with ctypes (:mod:`vg3s.occupancy.kernels`);
+  float32 and float64, CPU only.
 * ``"torch"``: chunked pure PyTorch (any device, any float dtype); the automatic fallback when the
   kernel cannot be built, with a one-time warning.
 """
@@ -29,17 +30,8 @@ backward recomputes them), so memory is ``O(voxels + Gaussians)``:
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import math
-import os
-import platform
-import shutil
-import subprocess
-import tempfile
-import threading
-import warnings
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from torch import Tensor
@@ -47,10 +39,11 @@ from torch.autograd.function import once_differentiable
 
 from vg3s.interfaces import ContractError, GaussianSet, VoxelGrid
 from vg3s.occupancy.anchors import quaternion_to_rotation
+from vg3s.occupancy.kernels import BACKENDS, KERNEL_DTYPES, dtype_suffix, load_library, use_compiled
 
 __all__ = ["splat_occupancy", "kernel_available", "SPLAT_BACKENDS"]
 
-SPLAT_BACKENDS = ("auto", "compiled", "torch")
+SPLAT_BACKENDS = BACKENDS
 #: below this total probability a voxel gets uniform semantics (reference ``prob_sum > 1e-9``)
 PROB_EPS = 1e-9
 #: Gaussian-voxel pairs per chunk of the PyTorch backend (about 100 bytes each at its peak)
@@ -129,28 +122,11 @@ def splat_occupancy(gaussians: GaussianSet, grid: VoxelGrid, scale_multiplier: f
         ``[B, X, Y, Z, C + 1]`` probabilities, last channel = empty; float64 for float64 input, else float32.
         Differentiable w.r.t. means, scales, rotations, opacities and semantics.
     """
-    if backend not in SPLAT_BACKENDS:
-        raise ContractError(f"splat_occupancy: backend must be one of {SPLAT_BACKENDS}, got {backend!r}")
+    use_kernel = use_compiled(backend, gaussians.means.device, "splat_occupancy")
     outs = []
     for t in _gaussian_terms(gaussians, grid, scale_multiplier):
-        use_kernel = _choose_kernel(backend, t.means)
         outs.append(_Splat.apply(t.means, t.cinv, t.weight, t.sem, t.bounds, grid, use_kernel))
     return torch.stack(outs) if len(outs) > 1 else outs[0].unsqueeze(0)  # B = 1: no 46 MB copy
-
-
-def _choose_kernel(backend: str, ref: Tensor) -> bool:
-    if backend == "torch":
-        return False
-    on_cpu = ref.device.type == "cpu"
-    if backend == "compiled":
-        if not on_cpu:
-            raise ContractError(f"splat_occupancy: the compiled backend runs on CPU tensors, got {ref.device}; "
-                                "use backend='torch' or 'auto' on other devices")
-        if _load_kernel() is None:
-            raise ContractError(f"splat_occupancy: the compiled CPU kernel could not be built ({_KERNEL.error}); "
-                                "install a C++ compiler (g++, or set CXX) or use backend='torch'")
-        return True
-    return on_cpu and _load_kernel() is not None
 
 
 class _Splat(torch.autograd.Function):
@@ -276,113 +252,24 @@ def _sym_matvec(c: Tensor, v: Tensor) -> Tensor:
 
 
 # --------------------------------------------------------------------------- compiled backend
-_SOURCE = Path(__file__).with_name("csrc") / "splat_cpu.cpp"
-_KERNEL_DTYPES = (torch.float32, torch.float64)
-
-
-class _KernelState:
-    """The process-wide compiled library: built (or found in the cache) at most once per process."""
-
-    def __init__(self) -> None:
-        self.lock = threading.Lock()
-        self.tried = False
-        self.lib: ctypes.CDLL | None = None
-        self.error = ""
-
-
-_KERNEL = _KernelState()
 
 
 def kernel_available() -> bool:
     """Whether the compiled CPU kernel is built (building it on the first call)."""
-    return _load_kernel() is not None
-
-
-def _compile_flags() -> list[str]:
-    flags = ["-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-march=native",
-             # lets GCC vectorise the float->int step of the exp; unlike -ffast-math it leaves the
-             # process's denormal handling alone
-             "-fno-trapping-math", "-fno-math-errno", "-fopenmp-simd"]
-    if platform.machine().lower() in ("x86_64", "amd64"):
-        flags.append("-mprefer-vector-width=512")
-    return flags
-
-
-def _cpu_signature() -> str:
-    """Identifies the CPU features -march=native compiles for, so a shared cache never serves a foreign build."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
-                return line
-    except OSError:
-        pass
-    return platform.machine() + platform.processor()
-
-
-def _cache_dir() -> Path:
-    return Path(os.environ.get("VG3S_CACHE_DIR", Path.home() / ".cache" / "vg3s")).expanduser() / "kernels"
-
-
-def _build_kernel() -> Path:
-    cxx = os.environ.get("CXX", "c++")
-    if shutil.which(cxx) is None:
-        raise RuntimeError(f"no C++ compiler {cxx!r} on PATH")
-    version = subprocess.run([cxx, "--version"], capture_output=True, text=True, check=True, timeout=60).stdout
-    flags = _compile_flags()
-    source = _SOURCE.read_bytes()
-    key = hashlib.sha256(b"\0".join([source, " ".join(flags).encode(), version.encode(),
-                                     _cpu_signature().encode()])).hexdigest()[:16]
-    target = _cache_dir() / f"splat_cpu_{key}.so"
-    if target.exists():
-        return target
-    target.parent.mkdir(parents=True, exist_ok=True)
-    # compile to a private temp file, then rename: concurrent builders never see a half-written library
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
-    os.close(fd)
-    try:
-        res = subprocess.run([cxx, *flags, str(_SOURCE), "-o", tmp], capture_output=True, text=True, timeout=600)
-        if res.returncode != 0:
-            raise RuntimeError(f"{cxx} failed: {res.stderr.strip()[-2000:]}")
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return target
-
-
-def _load_kernel() -> ctypes.CDLL | None:
-    with _KERNEL.lock:
-        if not _KERNEL.tried:
-            _KERNEL.tried = True
-            try:
-                lib = ctypes.CDLL(str(_build_kernel()))
-                ptr, i64, i32, f64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int, ctypes.c_double
-                head = [i64, i32, i32, i32, i32, ctypes.POINTER(f64), f64]
-                for suffix in ("f32", "f64"):
-                    getattr(lib, f"vg3s_splat_forward_{suffix}").argtypes = head + [ptr] * 7 + [i32]
-                    getattr(lib, f"vg3s_splat_backward_{suffix}").argtypes = head + [ptr] * 11 + [i32]
-                lib.vg3s_splat_state_numel.argtypes = [i32, i32, i32, i32]
-                lib.vg3s_splat_state_numel.restype = i64
-                _KERNEL.lib = lib
-            except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
-                _KERNEL.error = str(exc)
-                warnings.warn(f"vg3s splatting: the compiled CPU kernel is unavailable ({exc}); using the "
-                              "slower pure-PyTorch path. Install a C++ compiler (g++, or set CXX) to speed it up.",
-                              RuntimeWarning, stacklevel=3)
-        return _KERNEL.lib
+    return load_library() is not None
 
 
 def _kernel_call(name: str, means: Tensor, sem: Tensor, grid: VoxelGrid, tensors: list[Tensor]) -> None:
     # the C side trusts these pointers: insist on the layout it assumes
     for t in tensors:
         want = torch.int32 if t.dtype == torch.int32 else means.dtype
-        if t.dtype != want or not t.is_contiguous() or t.device.type != "cpu" or means.dtype not in _KERNEL_DTYPES:
+        if t.dtype != want or not t.is_contiguous() or t.device.type != "cpu" or means.dtype not in KERNEL_DTYPES:
             raise RuntimeError(f"splatting kernel: bad argument {t.dtype} {tuple(t.shape)} on {t.device} "
                                f"(expected contiguous CPU {means.dtype} in float32/float64)")
-    suffix = "f64" if means.dtype == torch.float64 else "f32"
+    suffix = dtype_suffix(means)
     x, y, z = grid.shape
     lower = (ctypes.c_double * 3)(*grid.lower)
-    fn = getattr(_KERNEL.lib, f"vg3s_splat_{name}_{suffix}")
+    fn = getattr(load_library(), f"vg3s_splat_{name}_{suffix}")
     fn(means.shape[0], sem.shape[1], x, y, z, lower, float(grid.voxel_size),
        *[t.data_ptr() for t in tensors], torch.get_num_threads())
 
@@ -393,7 +280,7 @@ def _kernel_forward(means: Tensor, cinv: Tensor, weight: Tensor, sem: Tensor, bo
     x, y, z = grid.shape
     n_ch = sem.shape[1]
     out = means.new_empty(x, y, z, n_ch + 1)
-    state = means.new_empty(_KERNEL.lib.vg3s_splat_state_numel(n_ch, x, y, z))
+    state = means.new_empty(load_library().vg3s_splat_state_numel(n_ch, x, y, z))
     _kernel_call("forward", means, sem, grid, [means, cinv, weight, sem, bounds, out, state])
     return out, state
 

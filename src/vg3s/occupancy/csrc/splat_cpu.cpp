@@ -17,8 +17,8 @@
 // Each thread sums its per-Gaussian gradients in a private double buffer; buffers are added in thread
 // order, so results are deterministic for a fixed thread count.
 //
-// Threads are plain std::threads (the caller passes torch.get_num_threads()). The inner loops run along z
-// in blocks of VW = 16 lanes over rows padded to a multiple of VW, marked `omp simd` (built with
+// Threads are plain std::threads (threads.h; the caller passes torch.get_num_threads()). The inner loops
+// run along z in blocks of VW = 16 lanes over rows padded to a multiple of VW, marked `omp simd` (built with
 // -fopenmp-simd: vectorisation hints only, no OpenMP runtime) and vectorised by GCC at -O3 without
 // -ffast-math (which, with GCC < 13, would switch the whole process to flush-to-zero).
 
@@ -26,8 +26,9 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
-#include <thread>
 #include <vector>
+
+#include "threads.h"
 
 namespace {
 
@@ -82,18 +83,7 @@ struct PlaneLists {
   }
 };
 
-template <typename F>
-void run_threads(int nthreads, const F& body) {
-  if (nthreads <= 1) {
-    body(0);
-    return;
-  }
-  std::vector<std::thread> pool;
-  pool.reserve(nthreads - 1);
-  for (int t = 1; t < nthreads; ++t) pool.emplace_back(body, t);
-  body(0);
-  for (auto& th : pool) th.join();
-}
+using vg3s::run_threads;
 
 // Voxel-centre coordinates along one axis, computed as the Python side does: (i + 0.5) * voxel + lower.
 template <typename T>

@@ -1,0 +1,151 @@
+// Sub-manifold sparse convolution on the CPU without materialising the gathered [pairs, C] matrices.
+//
+// Built with the other kernels into one library by vg3s.occupancy.kernels. The rulebook (built in Python,
+// vg3s.occupancy.sparse_conv.build_rulebook) lists pairs (o, i) grouped by kernel offset k, offsets in
+// order, and within one offset sorted by the output row o; start[k] .. start[k + 1] are offset k's pairs.
+//
+//   apply:        out[o] += x[i] @ W[k]                    for every pair (o, i) of offset k
+//   weight_grad:  G[k]   += x[i]^T grad_out[o]             (outer products, [C_in, C_out] per offset)
+//
+// The forward is `apply` with the layer's W; the input gradient is `apply` again on grad_out with
+// W'[k] = W[K - 1 - k]^T (a sub-manifold rulebook is symmetric: (o, i) at offset k iff (i, o) at the
+// opposite offset K - 1 - k), so neither pass writes through the input rows.
+//
+// Parallel layout: `apply` splits the output rows into contiguous ranges, one per thread, and walks the
+// offsets in order (one W[k], 64 KB at C = 128, stays in L2 while its pairs stream by), so no two threads
+// write the same row and the result does not depend on the thread count. `weight_grad` gives whole offsets
+// to threads (no two write the same G[k]) and takes its pairs four at a time, so each G row is loaded and
+// stored once per four rank-1 updates. Rows are accumulated in a local buffer of compile-time width when
+// C_out is 64 or 128 (registers), else in place.
+
+#include <algorithm>
+#include <cstdint>
+#include <vector>
+
+#include "threads.h"
+
+namespace {
+
+using vg3s::run_threads;
+
+// acc[0 .. cout) += x[0 .. cin) @ W, W row-major [cin, cout]
+template <typename T, int CO>
+inline void row_times_matrix(const T* __restrict x, const T* __restrict w, int cin, int cout, T* __restrict out) {
+  if constexpr (CO > 0) {
+    T acc[CO];
+    for (int c = 0; c < CO; ++c) acc[c] = out[c];
+    for (int a = 0; a < cin; ++a) {
+      const T s = x[a];
+      const T* wr = w + static_cast<int64_t>(a) * CO;
+#pragma omp simd
+      for (int c = 0; c < CO; ++c) acc[c] += s * wr[c];
+    }
+    for (int c = 0; c < CO; ++c) out[c] = acc[c];
+  } else {
+    for (int a = 0; a < cin; ++a) {
+      const T s = x[a];
+      const T* wr = w + static_cast<int64_t>(a) * cout;
+#pragma omp simd
+      for (int c = 0; c < cout; ++c) out[c] += s * wr[c];
+    }
+  }
+}
+
+template <typename T, int CO>
+void apply_rows(int64_t rows, int cin, int cout, int K, const int64_t* start, const int64_t* out_rows,
+                const int64_t* in_rows, const T* x, const T* w, T* out, int nthreads) {
+  run_threads(nthreads, [&](int tid) {
+    const int64_t lo = rows * tid / nthreads, hi = rows * (tid + 1) / nthreads;
+    for (int k = 0; k < K; ++k) {
+      const int64_t* first = out_rows + start[k];
+      const int64_t* last = out_rows + start[k + 1];
+      const int64_t b = std::lower_bound(first, last, lo) - out_rows;
+      const int64_t e = std::lower_bound(first, last, hi) - out_rows;
+      const T* wk = w + static_cast<int64_t>(k) * cin * cout;
+      for (int64_t p = b; p < e; ++p)
+        row_times_matrix<T, CO>(x + in_rows[p] * cin, wk, cin, cout, out + out_rows[p] * cout);
+    }
+  });
+}
+
+template <typename T>
+void apply(int64_t rows, int cin, int cout, int K, const int64_t* start, const int64_t* out_rows,
+           const int64_t* in_rows, const T* x, const T* w, T* out, int nthreads) {
+  if (cout == 128)
+    apply_rows<T, 128>(rows, cin, cout, K, start, out_rows, in_rows, x, w, out, nthreads);
+  else if (cout == 64)
+    apply_rows<T, 64>(rows, cin, cout, K, start, out_rows, in_rows, x, w, out, nthreads);
+  else
+    apply_rows<T, 0>(rows, cin, cout, K, start, out_rows, in_rows, x, w, out, nthreads);
+}
+
+template <typename T>
+void weight_grad(int cin, int cout, int K, const int64_t* start, const int64_t* out_rows, const int64_t* in_rows,
+                 const T* x, const T* grad_out, T* grad_w, int nthreads) {
+  // offsets to threads, largest first onto the least-loaded thread
+  std::vector<int> order(K);
+  for (int k = 0; k < K; ++k) order[k] = k;
+  std::sort(order.begin(), order.end(), [&](int a, int b) { return start[a + 1] - start[a] > start[b + 1] - start[b]; });
+  std::vector<int64_t> load(std::max(nthreads, 1), 0);
+  std::vector<int> owner(K);
+  for (int k : order) {
+    const int t = static_cast<int>(std::min_element(load.begin(), load.end()) - load.begin());
+    owner[k] = t;
+    load[t] += start[k + 1] - start[k];
+  }
+  run_threads(nthreads, [&](int tid) {
+    for (int k = 0; k < K; ++k) {
+      if (owner[k] != tid) continue;
+      T* g = grad_w + static_cast<int64_t>(k) * cin * cout;
+      std::fill(g, g + static_cast<int64_t>(cin) * cout, static_cast<T>(0));
+      int64_t p = start[k];
+      for (; p + 4 <= start[k + 1]; p += 4) {
+        const T* x0 = x + in_rows[p] * cin;
+        const T* x1 = x + in_rows[p + 1] * cin;
+        const T* x2 = x + in_rows[p + 2] * cin;
+        const T* x3 = x + in_rows[p + 3] * cin;
+        const T* g0 = grad_out + out_rows[p] * cout;
+        const T* g1 = grad_out + out_rows[p + 1] * cout;
+        const T* g2 = grad_out + out_rows[p + 2] * cout;
+        const T* g3 = grad_out + out_rows[p + 3] * cout;
+        for (int a = 0; a < cin; ++a) {
+          const T s0 = x0[a], s1 = x1[a], s2 = x2[a], s3 = x3[a];
+          T* gr = g + static_cast<int64_t>(a) * cout;
+#pragma omp simd
+          for (int c = 0; c < cout; ++c) gr[c] += s0 * g0[c] + s1 * g1[c] + s2 * g2[c] + s3 * g3[c];
+        }
+      }
+      for (; p < start[k + 1]; ++p) {
+        const T* xp = x + in_rows[p] * cin;
+        const T* gp = grad_out + out_rows[p] * cout;
+        for (int a = 0; a < cin; ++a) {
+          const T s = xp[a];
+          T* gr = g + static_cast<int64_t>(a) * cout;
+#pragma omp simd
+          for (int c = 0; c < cout; ++c) gr[c] += s * gp[c];
+        }
+      }
+    }
+  });
+}
+
+}  // namespace
+
+extern "C" {
+
+#define VG3S_DEFINE(SUFFIX, T)                                                                                   \
+  void vg3s_spconv_apply_##SUFFIX(int64_t rows, int cin, int cout, int K, const int64_t* start,               \
+                                  const int64_t* out_rows, const int64_t* in_rows, const T* x, const T* w,     \
+                                  T* out, int nthreads) {                                                      \
+    apply<T>(rows, cin, cout, K, start, out_rows, in_rows, x, w, out, nthreads);                                \
+  }                                                                                                            \
+  void vg3s_spconv_weight_grad_##SUFFIX(int cin, int cout, int K, const int64_t* start, const int64_t* out_rows, \
+                                        const int64_t* in_rows, const T* x, const T* grad_out, T* grad_w,      \
+                                        int nthreads) {                                                        \
+    weight_grad<T>(cin, cout, K, start, out_rows, in_rows, x, grad_out, grad_w, nthreads);                     \
+  }
+
+VG3S_DEFINE(f32, float)
+VG3S_DEFINE(f64, double)
+
+}  // extern "C"

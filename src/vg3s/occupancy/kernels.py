@@ -1,0 +1,172 @@
+"""The compiled CPU kernels of the occupancy head: built on first use, cached, loaded with ctypes.
+
+``csrc/*.cpp`` (splatting, deformable sampling, sparse convolution) are plain C++ with a C ABI: no torch
+headers, so a build takes a few seconds with the system compiler (``$CXX``, default ``c++``). The library goes to
+``$VG3S_CACHE_DIR/kernels`` (default ``~/.cache/vg3s/kernels``), keyed by the sources, the flags, the
+compiler version and the CPU's feature flags (``-march=native``), so a shared cache never serves a foreign
+build; it is compiled to a private temp file and renamed, so concurrent builders never see half a file.
+
+Each user (:mod:`~vg3s.occupancy.splatting`, :mod:`~vg3s.occupancy.deformable`,
+:mod:`~vg3s.occupancy.sparse_conv`) asks :func:`use_compiled` and falls back to its pure-PyTorch path when
+the library cannot be built (one warning per process).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+import torch
+
+from vg3s.interfaces import ContractError
+
+from .config import KERNEL_BACKENDS
+
+__all__ = ["BACKENDS", "KERNEL_DTYPES", "load_library", "library_error", "use_compiled", "dtype_suffix", "KernelState"]
+
+#: ``"auto"``: the compiled kernel on CPU when it builds, else PyTorch; ``"compiled"``: insist; ``"torch"``: never
+BACKENDS = KERNEL_BACKENDS
+#: the dtypes every kernel is compiled for (``_f32`` / ``_f64`` entry points)
+KERNEL_DTYPES = (torch.float32, torch.float64)
+
+_CSRC = Path(__file__).with_name("csrc")
+_SOURCES = (_CSRC / "splat_cpu.cpp", _CSRC / "deform_cpu.cpp", _CSRC / "spconv_cpu.cpp")
+_HEADERS = (_CSRC / "threads.h",)
+
+
+class KernelState:
+    """The process-wide compiled library: built (or found in the cache) at most once per process."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.tried = False
+        self.lib: ctypes.CDLL | None = None
+        self.error = ""
+
+
+_STATE = KernelState()
+
+
+def _compile_flags() -> list[str]:
+    flags = ["-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-march=native",
+             # lets GCC vectorise the float->int step of the exp; unlike -ffast-math it leaves the
+             # process's denormal handling alone
+             "-fno-trapping-math", "-fno-math-errno", "-fopenmp-simd"]
+    if platform.machine().lower() in ("x86_64", "amd64"):
+        flags.append("-mprefer-vector-width=512")
+    return flags
+
+
+def _cpu_signature() -> str:
+    """Identifies the CPU features -march=native compiles for, so a shared cache never serves a foreign build."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.machine() + platform.processor()
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("VG3S_CACHE_DIR", Path.home() / ".cache" / "vg3s")).expanduser() / "kernels"
+
+
+def _build() -> Path:
+    cxx = os.environ.get("CXX", "c++")
+    if shutil.which(cxx) is None:
+        raise RuntimeError(f"no C++ compiler {cxx!r} on PATH")
+    version = subprocess.run([cxx, "--version"], capture_output=True, text=True, check=True, timeout=60).stdout
+    flags = _compile_flags()
+    parts = [p.read_bytes() for p in (*_SOURCES, *_HEADERS)]
+    key = hashlib.sha256(b"\0".join([*parts, " ".join(flags).encode(), version.encode(),
+                                     _cpu_signature().encode()])).hexdigest()[:16]
+    target = _cache_dir() / f"vg3s_cpu_{key}.so"
+    if target.exists():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+    os.close(fd)
+    try:
+        res = subprocess.run([cxx, *flags, *map(str, _SOURCES), "-o", tmp], capture_output=True, text=True,
+                             timeout=600)
+        if res.returncode != 0:
+            raise RuntimeError(f"{cxx} failed: {res.stderr.strip()[-2000:]}")
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return target
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    """Argument types of every exported function (ctypes would otherwise pass 64-bit ints as C ints)."""
+    ptr, i64, i32, f64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int, ctypes.c_double
+    splat_head = [i64, i32, i32, i32, i32, ctypes.POINTER(f64), f64]
+    deform_head = [i64, i32, i32, i32, i64, i64]
+    for suffix in ("f32", "f64"):
+        getattr(lib, f"vg3s_splat_forward_{suffix}").argtypes = splat_head + [ptr] * 7 + [i32]
+        getattr(lib, f"vg3s_splat_backward_{suffix}").argtypes = splat_head + [ptr] * 11 + [i32]
+        getattr(lib, f"vg3s_deform_forward_{suffix}").argtypes = deform_head + [ptr] * 7 + [i32]
+        getattr(lib, f"vg3s_deform_backward_{suffix}").argtypes = deform_head + [ptr] * 10 + [i32]
+        getattr(lib, f"vg3s_spconv_apply_{suffix}").argtypes = [i64, i32, i32, i32] + [ptr] * 6 + [i32]
+        getattr(lib, f"vg3s_spconv_weight_grad_{suffix}").argtypes = [i32, i32, i32] + [ptr] * 6 + [i32]
+    lib.vg3s_splat_state_numel.argtypes = [i32, i32, i32, i32]
+    lib.vg3s_splat_state_numel.restype = i64
+
+
+def load_library() -> ctypes.CDLL | None:
+    """The compiled library, or ``None`` (with one ``RuntimeWarning`` per process) when it cannot be built."""
+    with _STATE.lock:
+        if not _STATE.tried:
+            _STATE.tried = True
+            try:
+                lib = ctypes.CDLL(str(_build()))
+                _declare(lib)
+                _STATE.lib = lib
+            except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+                _STATE.error = str(exc)
+                warnings.warn(f"vg3s: the compiled CPU kernels are unavailable ({exc}); splatting, deformable "
+                              "sampling and sparse convolution use their slower pure-PyTorch paths. Install a C++ "
+                              "compiler (g++, or set CXX) to speed them up.", RuntimeWarning, stacklevel=3)
+        return _STATE.lib
+
+
+def library_error() -> str:
+    """Why the library could not be built (empty when it was, or was never tried)."""
+    return _STATE.error
+
+
+def use_compiled(backend: str, device: torch.device, who: str) -> bool:
+    """Whether ``who`` (a name for error messages) runs its compiled kernel for tensors on ``device``.
+
+    Raises a :class:`~vg3s.interfaces.ContractError` for an unknown ``backend``, and for
+    ``backend="compiled"`` off the CPU or without a buildable library.
+    """
+    if backend not in BACKENDS:
+        raise ContractError(f"{who}: backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "torch":
+        return False
+    on_cpu = device.type == "cpu"
+    if backend == "compiled":
+        if not on_cpu:
+            raise ContractError(f"{who}: the compiled backend runs on CPU tensors, got {device}; "
+                                "use backend='torch' or 'auto' on other devices")
+        if load_library() is None:
+            raise ContractError(f"{who}: the compiled CPU kernel could not be built ({library_error()}); "
+                                "install a C++ compiler (g++, or set CXX) or use backend='torch'")
+        return True
+    return on_cpu and load_library() is not None
+
+
+def dtype_suffix(t: torch.Tensor) -> str:
+    """The entry-point suffix (``"f32"`` / ``"f64"``) for a tensor of one of :data:`KERNEL_DTYPES`."""
+    return "f64" if t.dtype == torch.float64 else "f32"
