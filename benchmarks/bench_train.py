@@ -9,7 +9,9 @@
   forward in bf16, HGFA at the paper's widths, the decoder with J = 25,600 Gaussians, splatting into
   200 x 200 x 16, loss, backward and the AdamW step, with the time split by stage; targets <= 30 s and
   peak memory <= 16 GiB on 2 CPU cores. The VGGT weights are random (the official checkpoint is not
-  downloadable here); the cost does not depend on their values.
+  downloadable here); the cost does not depend on their values. The first step pays one-time set-up
+  (oneDNN primitives, first-touch of the allocator's memory), so RESULTS.md records a later one
+  (``--paper-reps 2``: the second).
 
 Run: ``.venv/bin/python benchmarks/bench_train.py [--demo] [--paper] [--threads 2] [--steps 5]``.
 Times are wall-clock (``time.perf_counter``) and process CPU (``time.process_time``); on a shared machine
@@ -175,7 +177,7 @@ def main() -> None:
     p.add_argument("--paper-reps", type=int, default=2)
     p.add_argument("--paper-precision", default="bf16", choices=("fp32", "bf16"),
                    help="autocast of the adapter + decoder (the VFM always runs in bf16)")
-    p.add_argument("--grad-checkpoint", default="true", choices=("true", "false"),
+    p.add_argument("--grad-checkpoint", default="false", choices=("true", "false"),
                    help="decoder.grad_checkpoint for the paper step (recompute the decoder blocks in backward)")
     p.add_argument("--out", default="/tmp/vg3s-bench-train")
     args = p.parse_args()

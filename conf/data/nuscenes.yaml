@@ -13,7 +13,7 @@ photometric: true
 flip: false
 num_workers: 4
 synthetic:
-  num_train: 48
+  num_train: 96
   num_val: 24
   frames_per_scene: 4
   seed: 0

@@ -14,7 +14,7 @@ photometric: true
 flip: false
 num_workers: 0
 synthetic:
-  num_train: 48
+  num_train: 96
   num_val: 24
   frames_per_scene: 4
   seed: 0

@@ -7,9 +7,12 @@
 # Rows are keyed by the pipeline: gaussianformer2, vggt_random_hgfa, dinov2_hgfa, vggt_hgfa.
 defaults:
   - /pipeline: vggt_hgfa
+data:
+  synthetic:
+    num_train: 48      # the recorded study (benchmarks/RESULTS.md): 48 training samples (12 scenes) ...
 train:
-  epochs: 4            # half the demo schedule (192 steps): the 12 jobs take ~35 min on 2 cores with
-                       # +launcher=joblib and OMP_NUM_THREADS=1 (benchmarks/RESULTS.md)
+  epochs: 4            # ... x 4 epochs = 192 steps; the 12 jobs take ~31 min on 2 cores with
+                       # +launcher=joblib and OMP_NUM_THREADS=1
 report:
   table: ministudy
   row: ${hydra:runtime.choices.pipeline}

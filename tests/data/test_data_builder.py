@@ -4,8 +4,8 @@ import types
 from pathlib import Path
 
 import pytest
-from conftest import tiny_grid, tiny_synth
 from omegaconf import OmegaConf
+from synth_helpers import tiny_grid, tiny_synth
 
 import vg3s.data.synthetic as synthetic
 from vg3s.data.builder import build_datasets, native_image_size, voxel_grid
@@ -76,7 +76,7 @@ def test_yaml_configs_compose_into_data_config(tmp_path):
         assert cfg.name == name and cfg.image_size is None
     syn = to_data_config(OmegaConf.load(CONF / "synthetic.yaml"))
     assert voxel_grid(syn).shape == (100, 100, 8) and native_image_size(syn) == (144, 256)
-    assert (syn.synthetic.num_train, syn.synthetic.num_val) == (48, 24)
+    assert (syn.synthetic.num_train, syn.synthetic.num_val) == (96, 24)
     nus = to_data_config(OmegaConf.load(CONF / "nuscenes.yaml"))
     assert voxel_grid(nus).shape == (200, 200, 16) and native_image_size(nus) == (900, 1600)
     node = OmegaConf.load(CONF / "synthetic.yaml")

@@ -3,7 +3,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from conftest import NATIVE, PC_RANGE, SEED, VOXEL
+from synth_helpers import NATIVE, PC_RANGE, SEED, VOXEL
 
 from vg3s.data.config import DataError
 from vg3s.data.dataset import OccupancyDataset, collate_batch

@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from conftest import NATIVE, PC_RANGE, SEED, VOXEL
+from synth_helpers import NATIVE, PC_RANGE, SEED, VOXEL
 
 from vg3s.data.config import DataError
 from vg3s.data.dataset import OccupancyDataset

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from conftest import FAMILIES, build, images_for
+from vfm_helpers import FAMILIES, build, images_for
 
 from vg3s.interfaces import ContractError
 from vg3s.vfm.probe import probe_vfm

@@ -6,8 +6,8 @@ import logging
 
 import pytest
 import torch
-from conftest import build, images_for, official_state
 from safetensors.torch import save_file
+from vfm_helpers import build, images_for, official_state
 
 from vg3s.vfm.checkpoint import CheckpointMismatchError
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import FAMILIES, build, images_for
+from vfm_helpers import FAMILIES, build, images_for
 
 from vg3s.interfaces import VFM, ContractError
 from vg3s.vfm import dinov2, dinov3, dvgt, vggt

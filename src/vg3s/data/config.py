@@ -41,7 +41,7 @@ class SyntheticConfig:
         cache_dir: where generated splits are kept, one sub-directory per hash of the generation parameters.
     """
 
-    num_train: int = 48
+    num_train: int = 96
     num_val: int = 24
     frames_per_scene: int = 4
     seed: int = 0
