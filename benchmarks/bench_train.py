@@ -13,7 +13,10 @@
   (oneDNN primitives, first-touch of the allocator's memory), so RESULTS.md records a later one
   (``--paper-reps 2``: the second).
 
-Run: ``.venv/bin/python benchmarks/bench_train.py [--demo] [--paper] [--threads 2] [--steps 5]``.
+* ``--alloc``: the allocator effect behind ``retain_freed_memory`` (:mod:`vg3s.engine.memory`) on one
+  large element-wise op; ``--retain-memory false`` runs the other cases with glibc's default policy.
+
+Run: ``.venv/bin/python benchmarks/bench_train.py [--demo] [--paper] [--alloc] [--threads 2] [--steps 5]``.
 Times are wall-clock (``time.perf_counter``) and process CPU (``time.process_time``); on a shared machine
 the CPU time is the steadier figure.
 """
@@ -81,7 +84,8 @@ def run_demo(args: argparse.Namespace) -> None:
     rows = []
     for vfm, adapter in DEMO_PAIRS:
         proc = subprocess.run([sys.executable, __file__, "--one", vfm, adapter, "--steps", str(args.steps),
-                               "--threads", str(args.threads)], capture_output=True, text=True)
+                               "--threads", str(args.threads), "--retain-memory", args.retain_memory],
+                              capture_output=True, text=True)
         line = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
         if proc.returncode or not line:
             print(f"{vfm} + {adapter}: FAILED\n{proc.stderr[-2000:]}")
@@ -167,6 +171,32 @@ def run_paper(args: argparse.Namespace) -> None:
     print(f"peak RSS {peak_rss_gib():.2f} GiB (targets: <= 30 s per step, <= 16 GiB)")
 
 
+def run_alloc() -> None:
+    """``w * x`` on VGGT-1B-sized tokens (``[1, 6, 777, 2048]`` bf16 -> 38 MB float32 result), mean of 20,
+    with glibc's default ``malloc`` policy and then after :func:`vg3s.engine.memory.retain_freed_memory`."""
+    import torch
+
+    from vg3s.engine.memory import retain_freed_memory
+
+    x = torch.randn(1, 6, 777, 2048, dtype=torch.bfloat16)
+    w = torch.rand(1, 6, 777, 1)
+
+    def measure() -> tuple[float, float]:
+        for _ in range(10):  # the heap settles (a request a little larger than a freed block extends it)
+            w * x
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        t = time.perf_counter()
+        for _ in range(20):
+            w * x
+        return (time.perf_counter() - t) / 20, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults) / 20
+
+    (t0, f0) = measure()
+    applied = retain_freed_memory()
+    (t1, f1) = measure()
+    print(f"38 MB element-wise op: glibc default {t0 * 1e3:.1f} ms ({f0:.0f} page faults per op); "
+          f"retain_freed_memory ({applied}) {t1 * 1e3:.1f} ms ({f1:.0f} faults); ratio {t0 / t1:.1f}x")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--demo", action="store_true")
@@ -179,11 +209,22 @@ def main() -> None:
                    help="autocast of the adapter + decoder (the VFM always runs in bf16)")
     p.add_argument("--grad-checkpoint", default="false", choices=("true", "false"),
                    help="decoder.grad_checkpoint for the paper step (recompute the decoder blocks in backward)")
+    p.add_argument("--retain-memory", default="true", choices=("true", "false"),
+                   help="retain_freed_memory (the app's CPU default): glibc keeps freed memory instead of munmap")
+    p.add_argument("--alloc", action="store_true",
+                   help="only the allocator micro-benchmark: a 38 MB element-wise op, glibc default vs retained")
     p.add_argument("--out", default="/tmp/vg3s-bench-train")
     args = p.parse_args()
     import torch
 
     torch.set_num_threads(args.threads)
+    if args.alloc:
+        run_alloc()
+        return
+    if args.retain_memory == "true":
+        from vg3s.engine.memory import retain_freed_memory
+
+        print(f"retain_freed_memory: {retain_freed_memory()}")
     if args.one:
         print(json.dumps(one_demo(*args.one, args.steps, Path(args.out) / args.one[0])))
         return

@@ -14,6 +14,7 @@ device: auto           # auto | cpu | cuda | cuda:N
 ckpt: null             # checkpoint file or training run dir to evaluate / predict with (task=eval|predict)
 resume: null           # checkpoint file or run dir to continue training from
 run_dir: null          # null: Hydra's output directory (hydra.run.dir)
+retain_freed_memory: true  # CPU runs: glibc keeps freed memory for reuse instead of re-faulting it (vg3s.engine.memory)
 
 model:
   dim: ${decoder.dim}  # D: adapter output width = decoder width (paper 128)

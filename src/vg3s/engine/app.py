@@ -117,6 +117,10 @@ def run_task(cfg: DictConfig) -> float | None:
         raise ValueError(f"task must be one of {', '.join(TASKS)}, got {task!r}")
     t0 = time.perf_counter()
     dist, device = init_distributed(str(cfg.device))
+    if device.type == "cpu" and cfg.get("retain_freed_memory", False):
+        from vg3s.engine.memory import retain_freed_memory
+
+        retain_freed_memory()
     record: dict[str, Any] = {"status": "running", "error": None, "task": task,
                               "vfm": _choice(cfg, "vfm"), "adapter": _choice(cfg, "adapter"),
                               "scale": OmegaConf.select(cfg, "scale.name", default=None),
