@@ -10,8 +10,8 @@
   200 x 200 x 16, loss, backward and the AdamW step, with the time split by stage; targets <= 30 s and
   peak memory <= 16 GiB on 2 CPU cores. The VGGT weights are random (the official checkpoint is not
   downloadable here); the cost does not depend on their values. The first step pays one-time set-up
-  (oneDNN primitives, first-touch of the allocator's memory), so RESULTS.md records a later one
-  (``--paper-reps 2``: the second).
+  (oneDNN primitives, the heap growing to its working size) and so, less, does the second; RESULTS.md
+  records all three of ``--paper-reps 3`` and calls the third the steady state.
 
 * ``--alloc``: the allocator effect behind ``retain_freed_memory`` (:mod:`vg3s.engine.memory`) on one
   large element-wise op; ``--retain-memory false`` runs the other cases with glibc's default policy.
@@ -204,7 +204,7 @@ def main() -> None:
     p.add_argument("--one", nargs=2, metavar=("VFM", "ADAPTER"), help=argparse.SUPPRESS)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--steps", type=int, default=5)
-    p.add_argument("--paper-reps", type=int, default=2)
+    p.add_argument("--paper-reps", type=int, default=3)
     p.add_argument("--paper-precision", default="bf16", choices=("fp32", "bf16"),
                    help="autocast of the adapter + decoder (the VFM always runs in bf16)")
     p.add_argument("--grad-checkpoint", default="false", choices=("true", "false"),
