@@ -40,15 +40,27 @@ def _naive_fps(points: torch.Tensor, k: int) -> list[int]:
     return chosen
 
 
-def test_fps_on_a_line_and_against_naive() -> None:
+@pytest.mark.parametrize("backend", ["compiled", "torch"])
+def test_fps_on_a_line_and_against_naive(backend: str) -> None:
     line = torch.stack([torch.arange(10.0), torch.zeros(10), torch.zeros(10)], -1)
-    assert farthest_point_sampling(line[None], torch.tensor([10]), 4)[0].tolist() == [0, 9, 4, 2]
+    assert farthest_point_sampling(line[None], torch.tensor([10]), 4, backend)[0].tolist() == [0, 9, 4, 2]
     torch.manual_seed(0)
     pts = torch.randn(2, 50, 3)
     counts = torch.tensor([50, 30])  # the second sample only uses its first 30 points
-    idx = farthest_point_sampling(pts, counts, 12)
+    idx = farthest_point_sampling(pts, counts, 12, backend)
     assert idx[0].tolist() == _naive_fps(pts[0], 12)
     assert idx[1].tolist() == _naive_fps(pts[1, :30], 12)
+    # more picks than points: the exhausted sample repeats chosen points, never padding
+    few = farthest_point_sampling(pts, torch.tensor([50, 5]), 8, backend)
+    assert set(few[1].tolist()) == set(range(5))
+
+
+def test_compiled_fps_picks_equal_the_torch_loop() -> None:
+    torch.manual_seed(1)
+    pts = torch.randn(3, 4000, 3) * 20
+    counts = torch.tensor([4000, 3500, 1000])
+    assert torch.equal(farthest_point_sampling(pts, counts, 1500, "compiled"),
+                       farthest_point_sampling(pts, counts, 1500, "torch"))
 
 
 def test_pixel_rays_project_back_to_pixel_centres() -> None:

@@ -1,7 +1,8 @@
 """The compiled CPU kernels of the occupancy head: built on first use, cached, loaded with ctypes.
 
-``csrc/*.cpp`` (splatting, deformable sampling, sparse convolution) are plain C++ with a C ABI: no torch
-headers, so a build takes a few seconds with the system compiler (``$CXX``, default ``c++``). The library goes to
+``csrc/*.cpp`` (splatting, deformable sampling, sparse convolution, farthest point sampling) are plain
+C++ with a C ABI: no torch headers, so a build takes a few seconds with the system compiler (``$CXX``,
+default ``c++``). The library goes to
 ``$VG3S_CACHE_DIR/kernels`` (default ``~/.cache/vg3s/kernels``), keyed by the sources, the flags, the
 compiler version and the CPU's feature flags (``-march=native``), so a shared cache never serves a foreign
 build; it is compiled to a private temp file and renamed, so concurrent builders never see half a file.
@@ -38,7 +39,7 @@ BACKENDS = KERNEL_BACKENDS
 KERNEL_DTYPES = (torch.float32, torch.float64)
 
 _CSRC = Path(__file__).with_name("csrc")
-_SOURCES = (_CSRC / "splat_cpu.cpp", _CSRC / "deform_cpu.cpp", _CSRC / "spconv_cpu.cpp")
+_SOURCES = (_CSRC / "splat_cpu.cpp", _CSRC / "deform_cpu.cpp", _CSRC / "spconv_cpu.cpp", _CSRC / "fps_cpu.cpp")
 _HEADERS = (_CSRC / "threads.h",)
 
 
@@ -119,6 +120,7 @@ def _declare(lib: ctypes.CDLL) -> None:
         getattr(lib, f"vg3s_deform_backward_{suffix}").argtypes = deform_head + [ptr] * 10 + [i32]
         getattr(lib, f"vg3s_spconv_apply_{suffix}").argtypes = [i64, i32, i32, i32] + [ptr] * 6 + [i32]
         getattr(lib, f"vg3s_spconv_weight_grad_{suffix}").argtypes = [i32, i32, i32] + [ptr] * 6 + [i32]
+    lib.vg3s_fps.argtypes = [i64, i64, i64, ptr, ptr, ptr, i32]
     lib.vg3s_splat_state_numel.argtypes = [i32, i32, i32, i32]
     lib.vg3s_splat_state_numel.restype = i64
 

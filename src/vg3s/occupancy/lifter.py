@@ -35,6 +35,7 @@ from vg3s.interfaces import EMPTY_LABEL, NOISE_LABEL, ContractError, VoxelGrid
 
 from .anchors import AnchorSpace, default_properties, random_anchors
 from .config import DecoderConfig
+from .kernels import load_library, use_compiled
 
 __all__ = ["ray_basis", "pixel_rays", "inverse_cdf_sample", "farthest_point_sampling", "pixel_distribution_target",
            "pixel_distribution_loss", "DepthHead", "GaussianLifter"]
@@ -87,17 +88,26 @@ def inverse_cdf_sample(probs: Tensor, generator: torch.Generator | None = None) 
     return torch.searchsorted(cdf.contiguous(), u, right=True).clamp(max=probs.shape[-1] - 1)[..., 0]
 
 
-def farthest_point_sampling(points: Tensor, counts: Tensor, k: int) -> Tensor:
+def farthest_point_sampling(points: Tensor, counts: Tensor, k: int, backend: str = "auto") -> Tensor:
     """Iterative farthest point sampling, batched: ``points [B, N, 3]`` -> indices ``[B, k]``.
 
     Sample ``b`` uses its first ``counts[b] >= 1`` points (the rest is padding, never picked). Starts from
     point 0 and then repeatedly takes the point farthest from the chosen set (first one on ties), as
     ``pointops.farthest_point_sampling``; once a sample's points are exhausted its further picks repeat
     chosen points. One pass over the points per pick, all samples at once.
+
+    ``backend`` (:data:`vg3s.occupancy.kernels.BACKENDS`): the compiled CPU kernel (``csrc/fps_cpu.cpp``,
+    the same arithmetic in one C++ loop instead of ~8 small tensor ops per pick) or the PyTorch loop.
     """
     b, n, _ = points.shape
     if bool((counts < 1).any()):
         raise ValueError(f"farthest_point_sampling needs >= 1 point per sample, got counts {counts.tolist()}")
+    if use_compiled(backend, points.device, "farthest_point_sampling"):
+        pts = points.detach().float().contiguous()
+        cnt = counts.to(torch.int64).clamp(max=n).contiguous()
+        idx = torch.empty(b, k, dtype=torch.int64)
+        load_library().vg3s_fps(b, n, k, pts.data_ptr(), cnt.data_ptr(), idx.data_ptr(), torch.get_num_threads())
+        return idx
     p = points.detach().float().transpose(1, 2).contiguous()  # [B, 3, N]
     x, y, z = p.unbind(1)
     dist = torch.full((b, n), float("inf"), device=points.device)
@@ -200,6 +210,7 @@ class GaussianLifter(nn.Module):
         self.num_distribution = cfg.num_distribution
         self.jitter_std = float(cfg.jitter_std)
         self.fps_subsets = int(cfg.fps_subsets)
+        self.kernel_backend = cfg.kernel_backend
         num_random = cfg.num_random if cfg.init == "distribution" else cfg.num_gaussians
         self.random_anchors = nn.Parameter(random_anchors(num_random))
         if self.num_distribution > 0:
@@ -268,6 +279,6 @@ class GaussianLifter(nn.Module):
         for i, p in enumerate(parts):
             padded[i, :p.shape[0]] = p
         counts = torch.tensor([p.shape[0] for p in parts], device=padded.device)
-        idx = farthest_point_sampling(padded, counts, max(picks))
+        idx = farthest_point_sampling(padded, counts, max(picks), self.kernel_backend)
         chosen = [padded[i, idx[i, :picks[i]]] for i in range(len(parts))]
         return torch.stack([torch.cat(chosen[c * m:(c + 1) * m]) for c in range(len(clouds))])
