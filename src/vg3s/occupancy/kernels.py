@@ -2,14 +2,14 @@
 
 ``csrc/*.cpp`` (splatting, deformable sampling, sparse convolution, farthest point sampling) are plain
 C++ with a C ABI: no torch headers, so a build takes a few seconds with the system compiler (``$CXX``,
-default ``c++``). The library goes to
-``$VG3S_CACHE_DIR/kernels`` (default ``~/.cache/vg3s/kernels``), keyed by the sources, the flags, the
-compiler version and the CPU's feature flags (``-march=native``), so a shared cache never serves a foreign
-build; it is compiled to a private temp file and renamed, so concurrent builders never see half a file.
+default ``c++``). The library goes to ``$VG3S_CACHE_DIR/kernels`` (default ``~/.cache/vg3s/kernels``),
+keyed by the sources, the flags, the compiler version and the CPU's feature flags (``-march=native``),
+so a shared cache never serves a foreign build; it is compiled to a private temp file and renamed, so
+concurrent builders never see half a file.
 
 Each user (:mod:`~vg3s.occupancy.splatting`, :mod:`~vg3s.occupancy.deformable`,
-:mod:`~vg3s.occupancy.sparse_conv`) asks :func:`use_compiled` and falls back to its pure-PyTorch path when
-the library cannot be built (one warning per process).
+:mod:`~vg3s.occupancy.sparse_conv`, :mod:`~vg3s.occupancy.lifter`) asks :func:`use_compiled` and falls
+back to its pure-PyTorch path when the library cannot be built (one warning per process).
 """
 
 from __future__ import annotations
@@ -137,8 +137,8 @@ def load_library() -> ctypes.CDLL | None:
             except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
                 _STATE.error = str(exc)
                 warnings.warn(f"vg3s: the compiled CPU kernels are unavailable ({exc}); splatting, deformable "
-                              "sampling and sparse convolution use their slower pure-PyTorch paths. Install a C++ "
-                              "compiler (g++, or set CXX) to speed them up.", RuntimeWarning, stacklevel=3)
+                              "sampling, sparse convolution and FPS use their slower pure-PyTorch paths. Install "
+                              "a C++ compiler (g++, or set CXX) to speed them up.", RuntimeWarning, stacklevel=3)
         return _STATE.lib
 
 
