@@ -51,6 +51,43 @@ inline void row_times_matrix(const T* __restrict x, const T* __restrict w, int c
   }
 }
 
+// Four pairs of one offset at once: out_j[0 .. CO) += x_j @ W for j = 0..3. Their output rows are distinct
+// (an output site has one neighbour per offset), and the columns go in panels of four vector registers
+// per pair, so each W load feeds four FMAs: the single-row loop is bound by streaming W from L2.
+template <typename T, int CO>
+inline void four_rows_times_matrix(const T* const* x, const T* __restrict w, int cin, T* const* out) {
+  constexpr int PW = 4 * 64 / static_cast<int>(sizeof(T));  // 4 x 64-byte vectors
+  static_assert(CO % PW == 0, "CO must be a multiple of the panel width");
+  const T *__restrict x0 = x[0], *__restrict x1 = x[1], *__restrict x2 = x[2], *__restrict x3 = x[3];
+  for (int c0 = 0; c0 < CO; c0 += PW) {
+    T a0[PW], a1[PW], a2[PW], a3[PW];
+    for (int c = 0; c < PW; ++c) {
+      a0[c] = out[0][c0 + c];
+      a1[c] = out[1][c0 + c];
+      a2[c] = out[2][c0 + c];
+      a3[c] = out[3][c0 + c];
+    }
+    for (int a = 0; a < cin; ++a) {
+      const T s0 = x0[a], s1 = x1[a], s2 = x2[a], s3 = x3[a];
+      const T* __restrict wr = w + static_cast<int64_t>(a) * CO + c0;
+#pragma omp simd
+      for (int c = 0; c < PW; ++c) {
+        const T v = wr[c];
+        a0[c] += s0 * v;
+        a1[c] += s1 * v;
+        a2[c] += s2 * v;
+        a3[c] += s3 * v;
+      }
+    }
+    for (int c = 0; c < PW; ++c) {
+      out[0][c0 + c] = a0[c];
+      out[1][c0 + c] = a1[c];
+      out[2][c0 + c] = a2[c];
+      out[3][c0 + c] = a3[c];
+    }
+  }
+}
+
 template <typename T, int CO>
 void apply_rows(int64_t rows, int cin, int cout, int K, const int64_t* start, const int64_t* out_rows,
                 const int64_t* in_rows, const T* x, const T* w, T* out, int nthreads) {
@@ -62,7 +99,17 @@ void apply_rows(int64_t rows, int cin, int cout, int K, const int64_t* start, co
       const int64_t b = std::lower_bound(first, last, lo) - out_rows;
       const int64_t e = std::lower_bound(first, last, hi) - out_rows;
       const T* wk = w + static_cast<int64_t>(k) * cin * cout;
-      for (int64_t p = b; p < e; ++p)
+      int64_t p = b;
+      if constexpr (CO > 0) {
+        for (; p + 4 <= e; p += 4) {
+          const T* xs[4] = {x + in_rows[p] * cin, x + in_rows[p + 1] * cin, x + in_rows[p + 2] * cin,
+                            x + in_rows[p + 3] * cin};
+          T* os[4] = {out + out_rows[p] * cout, out + out_rows[p + 1] * cout, out + out_rows[p + 2] * cout,
+                      out + out_rows[p + 3] * cout};
+          four_rows_times_matrix<T, CO>(xs, wk, cin, os);
+        }
+      }
+      for (; p < e; ++p)
         row_times_matrix<T, CO>(x + in_rows[p] * cin, wk, cin, cout, out + out_rows[p] * cout);
     }
   });
