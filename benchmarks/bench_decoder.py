@@ -6,7 +6,7 @@ Measures, each against a simple reference run in the same process:
   camera with dense weights;
 * sparse conv: the rulebook SubMConv3d (compiled kernel and PyTorch) vs a dense ``Conv3d`` over the grid;
 * one encoder block at paper scale, forward + backward: compiled kernels vs the PyTorch paths;
-* FPS: exact vs ``fps_subsets=8``;
+* FPS: exact (compiled kernel and the PyTorch loop) vs ``fps_subsets=8``;
 * the full decoder: demo-scale forward + backward in float32 and bfloat16, paper-scale forward.
 
 Run: ``.venv/bin/python benchmarks/bench_decoder.py [--threads 1] [--skip-paper]``. Times are process
@@ -131,10 +131,15 @@ def bench_paper_block() -> None:
 def bench_fps() -> None:
     n, k = 37296, 19200  # VGGT-HGFA stride-7 level at 294x518, 6 cams, padded 2x (see RESULTS.md)
     pts = torch.randn(n, 3) * 20
-    t_exact = best(lambda: farthest_point_sampling(pts[None], torch.tensor([n]), k), repeats=1)
+    counts = torch.tensor([n])
+    t_exact = best(lambda: farthest_point_sampling(pts[None], counts, k, "compiled"), repeats=1)
+    t_torch = best(lambda: farthest_point_sampling(pts[None], counts, k, "torch"), repeats=1)
+    same = torch.equal(farthest_point_sampling(pts[None], counts, k, "compiled"),
+                       farthest_point_sampling(pts[None], counts, k, "torch"))
     parts = pts[torch.randperm(n)].view(8, n // 8, 3)
     t_sub = best(lambda: farthest_point_sampling(parts, torch.full((8,), n // 8), k // 8), repeats=1)
-    print(f"FPS {n} -> {k} points: exact {t_exact:.2f} s, fps_subsets=8 {t_sub:.2f} s, ratio {t_exact / t_sub:.1f}x")
+    print(f"FPS {n} -> {k} points, exact: compiled {t_exact:.2f} s, torch loop {t_torch:.2f} s, ratio "
+          f"{t_torch / t_exact:.1f}x, same picks {same}; fps_subsets=8 (compiled) {t_sub:.2f} s")
 
 
 def bench_decoder(skip_paper: bool) -> None:
