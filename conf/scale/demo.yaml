@@ -13,7 +13,7 @@ data:
     pc_range: [-24.0, -24.0, -5.0, 24.0, 24.0, 3.0]
     voxel_size: 1.0
 train:
-  epochs: 6            # 96 training samples (24 scenes) -> 576 steps: ~9 min on 2 idle cores with data generation
+  epochs: 6            # 96 training samples (24 scenes) -> 576 steps: ~8 min on 2 idle cores with data generation
   lr: 2.0e-3           # a short run: higher peak than the paper's 2e-4, same warm-up + cosine shape
   warmup_iters: 30
   eval_every: 192      # every 2 epochs (and at the end)
