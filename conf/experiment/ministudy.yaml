@@ -11,7 +11,7 @@ data:
   synthetic:
     num_train: 48      # the recorded study (benchmarks/RESULTS.md): 48 training samples (12 scenes) ...
 train:
-  epochs: 4            # ... x 4 epochs = 192 steps; the 12 jobs take ~31 min on 2 cores with
+  epochs: 4            # ... x 4 epochs = 192 steps; the 12 jobs take ~18 min on 2 cores with
                        # +launcher=joblib and OMP_NUM_THREADS=1
 report:
   table: ministudy
