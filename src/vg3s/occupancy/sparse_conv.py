@@ -92,16 +92,13 @@ class Rulebook:
         out_rows, in_rows: ``[M]`` site pairs, ``in = out + offset``; all pairs of offset ``o`` are contiguous
             and sorted by ``out_rows`` (the compiled kernel relies on both).
         counts: pairs per offset (``k^3`` entries, row-major over the kernel indices ``(i, j, l)``).
+        start: ``[k^3 + 1]`` int64 offset of each kernel offset's first pair (the compiled kernel's index).
     """
 
     out_rows: Tensor
     in_rows: Tensor
     counts: list[int]
-
-    @property
-    def start(self) -> Tensor:
-        """``[k^3 + 1]`` int64 offsets of each kernel offset's first pair (the compiled kernel's index)."""
-        return torch.tensor([0, *itertools.accumulate(self.counts)], dtype=torch.int64)
+    start: Tensor
 
 
 def build_rulebook(vox: Voxelization, kernel_size: int) -> Rulebook:
@@ -118,7 +115,8 @@ def build_rulebook(vox: Voxelization, kernel_size: int) -> Rulebook:
     found = inside & (vox.keys[pos] == nkeys)  # [k^3, N]
     off_idx, out_rows = found.nonzero(as_tuple=True)  # sorted by offset
     counts = torch.bincount(off_idx, minlength=offsets.shape[0]).tolist()
-    return Rulebook(out_rows, pos[off_idx, out_rows], counts)
+    start = torch.tensor([0, *itertools.accumulate(counts)], dtype=torch.int64)
+    return Rulebook(out_rows, pos[off_idx, out_rows], counts, start)
 
 
 class SubMConv3d(nn.Module):

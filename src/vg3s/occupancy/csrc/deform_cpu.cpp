@@ -116,17 +116,7 @@ void backward(const Layout& lay, const T* const* maps, const int64_t* img, const
   std::vector<int64_t> start, order;
   bucket(img, lay.n, lay.images, start, order);
   // whole images per thread, largest first onto the least-loaded thread
-  std::vector<int64_t> by_size(lay.images);
-  std::iota(by_size.begin(), by_size.end(), 0);
-  std::sort(by_size.begin(), by_size.end(), [&](int64_t a, int64_t b) {
-    return start[a + 1] - start[a] > start[b + 1] - start[b];
-  });
-  std::vector<int64_t> load(std::max(nthreads, 1), 0), owner(lay.images);
-  for (int64_t im : by_size) {
-    const int t = static_cast<int>(std::min_element(load.begin(), load.end()) - load.begin());
-    owner[im] = t;
-    load[t] += start[im + 1] - start[im];
-  }
+  const std::vector<int> owner = vg3s::assign_largest_first(start.data(), lay.images, nthreads);
   const int D = lay.D, Dg = lay.D / lay.G;
   run_threads(nthreads, [&](int tid) {
     for (int64_t im = 0; im < lay.images; ++im) {

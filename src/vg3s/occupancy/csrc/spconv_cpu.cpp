@@ -130,16 +130,7 @@ template <typename T>
 void weight_grad(int cin, int cout, int K, const int64_t* start, const int64_t* out_rows, const int64_t* in_rows,
                  const T* x, const T* grad_out, T* grad_w, int nthreads) {
   // offsets to threads, largest first onto the least-loaded thread
-  std::vector<int> order(K);
-  for (int k = 0; k < K; ++k) order[k] = k;
-  std::sort(order.begin(), order.end(), [&](int a, int b) { return start[a + 1] - start[a] > start[b + 1] - start[b]; });
-  std::vector<int64_t> load(std::max(nthreads, 1), 0);
-  std::vector<int> owner(K);
-  for (int k : order) {
-    const int t = static_cast<int>(std::min_element(load.begin(), load.end()) - load.begin());
-    owner[k] = t;
-    load[t] += start[k + 1] - start[k];
-  }
+  const std::vector<int> owner = vg3s::assign_largest_first(start, K, nthreads);
   run_threads(nthreads, [&](int tid) {
     for (int k = 0; k < K; ++k) {
       if (owner[k] != tid) continue;
