@@ -7,8 +7,10 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from vg3s.vfm.layers import Attention, DINOv3Rope, LinearKMaskedBias, SwiGLUFFN, VGGTRope2D, apply_rope, make_ffn
+from vg3s.vfm.layers.linear import ACTIVATIONS, fused_path, linear_act
 
 
 def _official_vggt_rope(x: torch.Tensor, pos: torch.Tensor, freq: float = 100.0) -> torch.Tensor:
@@ -110,3 +112,55 @@ def test_mlp_gelu_in_place_without_autograd_matches_the_graph_path():
     y = mlp(x.requires_grad_())  # with autograd: the out-of-place GELU, gradients flow
     y.sum().backward()
     assert x.grad is not None and torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
+
+
+needs_onednn = pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason="PyTorch built without oneDNN")
+
+
+def _bf16_linear(cls: type[nn.Linear] = nn.Linear) -> nn.Linear:
+    torch.manual_seed(0)
+    lin = cls(64, 96)
+    with torch.no_grad():
+        lin.bias.uniform_(-1.0, 1.0)
+    return lin.to(torch.bfloat16)
+
+
+@needs_onednn
+@pytest.mark.parametrize("act", ACTIVATIONS)
+@pytest.mark.parametrize("cls", [nn.Linear, LinearKMaskedBias])
+@pytest.mark.parametrize("input_dtype", [torch.float32, torch.bfloat16])
+def test_linear_act_fused_path_matches_the_float32_formula(act, cls, input_dtype):
+    """The frozen bf16 fast path: bias (masked for DINOv3's qkv) and activation fused, one bf16 rounding."""
+    lin = _bf16_linear(cls)
+    x = torch.randn(2, 37, 64, generator=torch.Generator().manual_seed(1))
+    bias = lin.bias.float() * (lin.bias_mask if cls is LinearKMaskedBias else 1.0)
+    ref = F.linear(x.bfloat16().float(), lin.weight.float(), bias)
+    ref = {"none": ref, "gelu": F.gelu(ref), "silu": F.silu(ref)}[act]
+    with torch.no_grad(), torch.autocast("cpu", torch.bfloat16):
+        assert fused_path(x.to(input_dtype), lin.weight)
+        got = linear_act(lin, x.to(input_dtype), act)
+        unfused = {"none": lambda y: y, "gelu": F.gelu, "silu": F.silu}[act](lin(x.to(input_dtype)))
+    assert got.dtype == torch.bfloat16 and got.shape == (2, 37, 96)
+    torch.testing.assert_close(got.float(), ref, rtol=1e-2, atol=1e-2)  # bf16 output rounding
+    torch.testing.assert_close(got.float(), unfused.float(), rtol=2e-2, atol=2e-2)
+    if cls is LinearKMaskedBias and act == "none":  # the key third carries no bias
+        no_bias = F.linear(x.bfloat16().float(), lin.weight.float())[..., 32:64]
+        torch.testing.assert_close(got[..., 32:64].float(), no_bias, rtol=1e-2, atol=1e-2)
+
+
+@needs_onednn
+def test_linear_act_keeps_the_module_path_for_training_float32_and_uncast_inputs():
+    lin = _bf16_linear()
+    x = torch.randn(3, 64)
+    assert not fused_path(x, lin.weight)  # float32 input, no autocast: F.linear would refuse it too
+    with torch.autocast("cpu", torch.bfloat16):
+        assert not fused_path(x.requires_grad_(), lin.weight)  # autograd needs the graph path
+        y = linear_act(lin, x, "gelu")
+        y.float().sum().backward()
+    assert x.grad is not None and x.grad.abs().sum() > 0
+    fp32 = nn.Linear(64, 96)
+    with torch.no_grad():
+        assert not fused_path(x, fp32.weight)
+        torch.testing.assert_close(linear_act(fp32, x, "silu"), F.silu(fp32(x)))
+    with pytest.raises(ValueError, match="unknown activation 'tanh'"):
+        linear_act(fp32, x, "tanh")

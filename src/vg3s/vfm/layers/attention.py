@@ -4,33 +4,19 @@ One implementation covers the three official variants: VGGT's ``Attention`` (qk-
 ``nn.LayerNorm(D_head)`` and 2D RoPE), DINOv2's (neither) and DINOv3's ``SelfAttention`` (RoPE
 and the masked K bias). Checkpoint keys: ``qkv``, ``q_norm``, ``k_norm``, ``proj`` and, for
 DINOv3, the persistent buffer ``qkv.bias_mask``. The product runs in
-``F.scaled_dot_product_attention`` (flash kernel on CPU / CUDA).
+``F.scaled_dot_product_attention`` (flash kernel on CPU / CUDA); the projections go through
+:func:`~vg3s.vfm.layers.linear.linear_act` (the fused-bias inference path of frozen bf16 VFMs).
 """
 
 from __future__ import annotations
 
-import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from vg3s.vfm.layers.linear import LinearKMaskedBias, linear_act
 from vg3s.vfm.layers.rope import RopeTable, apply_rope
 
-__all__ = ["Attention", "LinearKMaskedBias"]
-
-
-class LinearKMaskedBias(nn.Linear):
-    """The DINOv3 qkv projection: its bias is multiplied by ``bias_mask`` (1 for q and v, 0 for k)."""
-
-    def __init__(self, in_features: int, out_features: int, bias: bool = True) -> None:
-        super().__init__(in_features, out_features, bias=bias)
-        if bias:
-            mask = torch.ones(out_features)
-            mask[out_features // 3: 2 * out_features // 3] = 0.0  # what DINOv3's init_weights stores
-            self.register_buffer("bias_mask", mask, persistent=True)
-
-    def forward(self, x: Tensor) -> Tensor:
-        bias = None if self.bias is None else self.bias * self.bias_mask.to(self.bias.dtype)
-        return F.linear(x, self.weight, bias)
+__all__ = ["Attention"]
 
 
 class Attention(nn.Module):
@@ -58,7 +44,7 @@ class Attention(nn.Module):
     def forward(self, x: Tensor, rope: RopeTable | None = None) -> Tensor:
         """``x [B, N, D]``; ``rope`` tables ``[N, C, D_head / C]`` or ``None``."""
         b, n, d = x.shape
-        q, k, v = self.qkv(x).view(b, n, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
+        q, k, v = linear_act(self.qkv, x).view(b, n, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
         q, k = self.q_norm(q), self.k_norm(k)
         if rope is not None:
             q, k = apply_rope(q, rope), apply_rope(k, rope)
@@ -66,4 +52,4 @@ class Attention(nn.Module):
         # [B, H, N, D_head] operands: the CPU flash kernel is ~20 % slower on the strided qkv views
         q, k, v = (t.to(v.dtype).contiguous() for t in (q, k, v))
         x = F.scaled_dot_product_attention(q, k, v)
-        return self.proj(x.transpose(1, 2).reshape(b, n, d))
+        return linear_act(self.proj, x.transpose(1, 2).reshape(b, n, d))

@@ -2,14 +2,16 @@
 
 Attribute names follow the official checkpoints: ``fc1`` / ``fc2`` for the GELU MLP,
 ``w12`` / ``w3`` for DINOv2's fused SwiGLU (ViT-g) and ``w1`` / ``w2`` / ``w3`` for DINOv3's
-SwiGLU (the ``plus`` and 7B variants).
+SwiGLU (the ``plus`` and 7B variants). Every projection goes through
+:func:`~vg3s.vfm.layers.linear.linear_act`, which fuses bias and activation for frozen bf16 VFMs.
 """
 
 from __future__ import annotations
 
-import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from vg3s.vfm.layers.linear import linear_act
 
 __all__ = ["Mlp", "SwiGLUFFN", "make_ffn", "FFN_KINDS"]
 
@@ -20,15 +22,11 @@ class Mlp(nn.Module):
     def __init__(self, dim: int, hidden: int, bias: bool = True) -> None:
         super().__init__()
         self.fc1 = nn.Linear(dim, hidden, bias=bias)
-        self.act = nn.GELU()
         self.fc2 = nn.Linear(hidden, dim, bias=bias)
 
     def forward(self, x: Tensor) -> Tensor:
-        h = self.fc1(x)
-        # frozen VFMs run without autograd: GELU in place skips a fresh [tokens, hidden] buffer, whose
-        # first-touch page faults cost more than the GELU itself at the paper input (~1 s per VGGT forward)
-        h = self.act(h) if h.requires_grad else torch.ops.aten.gelu_(h)
-        return self.fc2(h)
+        # one fused pass (bias + GELU) for frozen bf16 VFMs; an in-place GELU without a graph otherwise
+        return linear_act(self.fc2, linear_act(self.fc1, x, "gelu"))
 
 
 class SwiGLUFFN(nn.Module):
@@ -54,10 +52,11 @@ class SwiGLUFFN(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         if self.fused:
-            x1, x2 = self.w12(x).chunk(2, dim=-1)
+            x1, x2 = linear_act(self.w12, x).chunk(2, dim=-1)
+            x1 = F.silu(x1)
         else:
-            x1, x2 = self.w1(x), self.w2(x)
-        return self.w3(F.silu(x1) * x2)
+            x1, x2 = linear_act(self.w1, x, "silu"), linear_act(self.w2, x)
+        return linear_act(self.w3, x1 * x2)
 
 
 #: FFN names as the official configs spell them

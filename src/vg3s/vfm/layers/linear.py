@@ -1,0 +1,77 @@
+"""The linear layers of the VFM blocks and their inference fast path.
+
+:func:`linear_act` computes ``act(linear(x))``. A frozen bf16 VFM on CPU spends a third of its
+matmul time outside the product itself: ``addmm`` first copies the broadcast bias into the
+``[tokens, out]`` result, and the FFN's GELU is another full pass over the widest activation
+(``[4692, 4096]`` per VGGT-1B block at the paper input). Without autograd, on CPU, with bf16
+weights, the layer runs instead as one oneDNN inner product with the bias and the activation
+as post-ops (``torch.ops.mkldnn._linear_pointwise``, the op PyTorch's own CPU compiler emits
+for ``linear + gelu``): the same bf16 weights, float32 accumulation, one rounding of the
+output to bf16 instead of two (after the bias, after GELU). Measured in ``benchmarks/``
+(``bench_vfm.py``): VGGT-1B at the paper input 13.2 s -> 11.5 s on 2 cores.
+
+Everywhere else (training, CUDA, float32 weights, a PyTorch build without oneDNN) it is the
+plain ``linear`` module followed by the activation, so gradients and other devices are untouched.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["LinearKMaskedBias", "linear_act", "fused_path", "ACTIVATIONS"]
+
+#: activation name -> (oneDNN post-op, its algorithm argument)
+_POST_OPS = {"none": ("none", ""), "gelu": ("gelu", "none"), "silu": ("swish", "")}
+ACTIVATIONS = tuple(_POST_OPS)
+_HAS_FUSED_OP = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+
+
+class LinearKMaskedBias(nn.Linear):
+    """The DINOv3 qkv projection: its bias is multiplied by ``bias_mask`` (1 for q and v, 0 for k)."""
+
+    def __init__(self, in_features: int, out_features: int, bias: bool = True) -> None:
+        super().__init__(in_features, out_features, bias=bias)
+        if bias:
+            mask = torch.ones(out_features)
+            mask[out_features // 3: 2 * out_features // 3] = 0.0  # what DINOv3's init_weights stores
+            self.register_buffer("bias_mask", mask, persistent=True)
+
+    def effective_bias(self) -> Tensor | None:
+        """The bias the layer adds: ``bias * bias_mask`` (``None`` without a bias)."""
+        return None if self.bias is None else self.bias * self.bias_mask.to(self.bias.dtype)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.linear(x, self.weight, self.effective_bias())
+
+
+def fused_path(x: Tensor, weight: Tensor) -> bool:
+    """Whether :func:`linear_act` runs ``x`` through the fused oneDNN op: CPU, no autograd, bf16 weights.
+
+    The input must be bf16 already or be cast to it by an active CPU bf16 autocast (as ``F.linear``
+    would do), so the fused op never changes which inputs are accepted.
+    """
+    if not _HAS_FUSED_OP or x.device.type != "cpu" or weight.dtype != torch.bfloat16:
+        return False
+    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad):
+        return False
+    return x.dtype == torch.bfloat16 or (torch.is_autocast_enabled("cpu")
+                                         and torch.get_autocast_dtype("cpu") == torch.bfloat16)
+
+
+def linear_act(linear: nn.Linear, x: Tensor, act: str = "none") -> Tensor:
+    """``act(linear(x))`` for ``x [..., in]`` -> ``[..., out]``; ``act`` is one of :data:`ACTIVATIONS`."""
+    if act not in _POST_OPS:
+        raise ValueError(f"unknown activation {act!r}; choose one of {ACTIVATIONS}")
+    if fused_path(x, linear.weight):
+        bias = linear.effective_bias() if isinstance(linear, LinearKMaskedBias) else linear.bias
+        bias = None if bias is None else bias.to(torch.bfloat16)
+        attr, algorithm = _POST_OPS[act]
+        return torch.ops.mkldnn._linear_pointwise(x.to(torch.bfloat16), linear.weight, bias, attr, [], algorithm)
+    y = linear(x)
+    if act == "none":
+        return y
+    if not y.requires_grad:  # no graph: in place, sparing a fresh [tokens, out] buffer and its page faults
+        return torch.ops.aten.gelu_(y) if act == "gelu" else F.silu(y, inplace=True)
+    return F.gelu(y) if act == "gelu" else F.silu(y)
