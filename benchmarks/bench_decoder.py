@@ -7,6 +7,7 @@ Measures, each against a simple reference run in the same process:
 * sparse conv: the rulebook SubMConv3d (compiled kernel and PyTorch) vs a dense ``Conv3d`` over the grid;
 * one encoder block at paper scale, forward + backward: compiled kernels vs the PyTorch paths;
 * FPS: exact (compiled kernel and the PyTorch loop) vs ``fps_subsets=8``;
+* dropout (decoder / TATR FFNs): the compiled counter-based mask vs ``F.dropout``, forward + backward;
 * the full decoder: demo-scale forward + backward in float32 and bfloat16, paper-scale forward.
 
 Run: ``.venv/bin/python benchmarks/bench_decoder.py [--threads 1] [--skip-paper]``. Times are process
@@ -27,6 +28,7 @@ from vg3s.interfaces import FeaturePyramid, VoxelGrid
 from vg3s.occupancy.config import DecoderConfig
 from vg3s.occupancy.decoder import GaussianDecoder
 from vg3s.occupancy.deformable import Pairs, aggregate
+from vg3s.occupancy.dropout import dropout
 from vg3s.occupancy.lifter import farthest_point_sampling
 from vg3s.occupancy.rig import surround_rig
 from vg3s.occupancy.sparse_conv import SubMConv3d, build_rulebook, voxelize
@@ -192,6 +194,17 @@ def bench_decoder(skip_paper: bool) -> None:
         print(f"decoder paper forward (J=25600, D=128, 4 blocks, 6x{image}), {dtype}, fps_subsets={subsets}: {t:.2f} s")
 
 
+def bench_dropout() -> None:
+    """The FFN dropout at the paper size: compiled counter-based mask vs ``F.dropout`` (``bernoulli_``)."""
+    for dtype in (torch.bfloat16, torch.float32):
+        x = torch.randn(1, 25600, 512, dtype=dtype, requires_grad=True)  # one decoder FFN hidden activation
+        g = torch.randn(1, 25600, 512, dtype=dtype)
+        t_ours = best(lambda x=x, g=g: torch.autograd.grad(dropout(x, 0.1, backend="compiled"), x, g))
+        t_ref = best(lambda x=x, g=g: torch.autograd.grad(F.dropout(x, 0.1, training=True), x, g))
+        print(f"dropout fwd+bwd p=0.1 on [1, 25600, 512] {str(dtype).split('.')[1]}: compiled {t_ours * 1e3:.1f} ms, "
+              f"F.dropout {t_ref * 1e3:.1f} ms, ratio {t_ref / t_ours:.1f}x")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1)
@@ -204,6 +217,7 @@ def main() -> None:
     if not args.skip_paper:
         bench_paper_block()
     bench_fps()
+    bench_dropout()
     bench_decoder(args.skip_paper)
 
 

@@ -1,6 +1,6 @@
 """The compiled CPU kernels of the occupancy head: built on first use, cached, loaded with ctypes.
 
-``csrc/*.cpp`` (splatting, deformable sampling, sparse convolution, farthest point sampling) are plain
+``csrc/*.cpp`` (splatting, deformable sampling, sparse convolution, farthest point sampling, dropout) are plain
 C++ with a C ABI: no torch headers, so a build takes a few seconds with the system compiler (``$CXX``,
 default ``c++``). The library goes to ``$VG3S_CACHE_DIR/kernels`` (default ``~/.cache/vg3s/kernels``),
 keyed by the sources, the flags, the compiler version and the CPU's feature flags (``-march=native``),
@@ -8,7 +8,8 @@ so a shared cache never serves a foreign build; it is compiled to a private temp
 concurrent builders never see half a file.
 
 Each user (:mod:`~vg3s.occupancy.splatting`, :mod:`~vg3s.occupancy.deformable`,
-:mod:`~vg3s.occupancy.sparse_conv`, :mod:`~vg3s.occupancy.lifter`) asks :func:`use_compiled` and falls
+:mod:`~vg3s.occupancy.sparse_conv`, :mod:`~vg3s.occupancy.lifter`, :mod:`~vg3s.occupancy.dropout`) asks
+:func:`use_compiled` and falls
 back to its pure-PyTorch path when the library cannot be built (one warning per process).
 """
 
@@ -39,7 +40,7 @@ BACKENDS = KERNEL_BACKENDS
 KERNEL_DTYPES = (torch.float32, torch.float64)
 
 _CSRC = Path(__file__).with_name("csrc")
-_SOURCES = (_CSRC / "splat_cpu.cpp", _CSRC / "deform_cpu.cpp", _CSRC / "spconv_cpu.cpp", _CSRC / "fps_cpu.cpp")
+_SOURCES = tuple(_CSRC / f"{name}_cpu.cpp" for name in ("splat", "deform", "spconv", "fps", "dropout"))
 _HEADERS = (_CSRC / "threads.h",)
 
 
@@ -120,6 +121,8 @@ def _declare(lib: ctypes.CDLL) -> None:
         getattr(lib, f"vg3s_deform_backward_{suffix}").argtypes = deform_head + [ptr] * 10 + [i32]
         getattr(lib, f"vg3s_spconv_apply_{suffix}").argtypes = [i64, i32, i32, i32] + [ptr] * 6 + [i32]
         getattr(lib, f"vg3s_spconv_weight_grad_{suffix}").argtypes = [i32, i32, i32] + [ptr] * 6 + [i32]
+    for suffix in ("f32", "f64", "bf16"):
+        getattr(lib, f"vg3s_dropout_{suffix}").argtypes = [ptr, ptr, i64, ctypes.c_uint64, ctypes.c_uint32, f64, i32]
     lib.vg3s_fps.argtypes = [i64, i64, i64, ptr, ptr, ptr, i32]
     lib.vg3s_splat_state_numel.argtypes = [i32, i32, i32, i32]
     lib.vg3s_splat_state_numel.restype = i64
@@ -137,8 +140,9 @@ def load_library() -> ctypes.CDLL | None:
             except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
                 _STATE.error = str(exc)
                 warnings.warn(f"vg3s: the compiled CPU kernels are unavailable ({exc}); splatting, deformable "
-                              "sampling, sparse convolution and FPS use their slower pure-PyTorch paths. Install "
-                              "a C++ compiler (g++, or set CXX) to speed them up.", RuntimeWarning, stacklevel=3)
+                              "sampling, sparse convolution, FPS and dropout use their slower pure-PyTorch paths. "
+                              "Install a C++ compiler (g++, or set CXX) to speed them up.",
+                              RuntimeWarning, stacklevel=3)
         return _STATE.lib
 
 

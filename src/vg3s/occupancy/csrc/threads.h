@@ -1,5 +1,5 @@
-// Shared by the vg3s CPU kernels: run body(t) for t = 0 .. nthreads - 1 on plain std::threads (the caller
-// passes torch.get_num_threads(); thread 0 is the calling thread), and a static work split.
+// Shared by the vg3s CPU kernels: run body(t) for t = 0 .. nthreads - 1, each on a fresh std::thread (the
+// caller passes torch.get_num_threads() and waits), and a static work split.
 #pragma once
 
 #include <algorithm>
@@ -10,16 +10,15 @@
 
 namespace vg3s {
 
+// Why the calling thread only waits, even for one worker: the same sparse-conv gather-multiply measured
+// 1.3-1.5x slower on the calling (Python main) thread than on a fresh thread, with one worker and with two,
+// in repeated runs (the caller's stack sits next to the workers' captured arguments and its placement
+// varies; we did not pin the cause down further). A thread start costs ~30 us against >= 1 ms of work here.
 template <typename F>
 void run_threads(int nthreads, const F& body) {
-  if (nthreads <= 1) {
-    body(0);
-    return;
-  }
   std::vector<std::thread> pool;
-  pool.reserve(nthreads - 1);
-  for (int t = 1; t < nthreads; ++t) pool.emplace_back(body, t);
-  body(0);
+  pool.reserve(std::max(nthreads, 1));
+  for (int t = 0; t < std::max(nthreads, 1); ++t) pool.emplace_back(body, t);
   for (auto& th : pool) th.join();
 }
 

@@ -1,0 +1,111 @@
+"""The compiled-mask dropout: PyTorch's dropout semantics, reproducible masks, and the fallback."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from vg3s.interfaces import ContractError
+from vg3s.occupancy import kernels
+from vg3s.occupancy.dropout import Dropout, _CompiledDropout, dropout
+
+DTYPES = [torch.float32, torch.float64, torch.bfloat16]
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("p", [0.1, 0.5])
+def test_drops_a_fraction_p_and_scales_the_rest(dtype: torch.dtype, p: float) -> None:
+    torch.manual_seed(0)
+    x = torch.rand(300, 1000, dtype=dtype) + 0.5  # never zero, so a zero in the output is a dropped element
+    y = dropout(x, p, backend="compiled")
+    dropped = (y == 0).double().mean().item()
+    n = x.numel()
+    assert abs(dropped - p) < 5 * math.sqrt(p * (1 - p) / n)  # binomial: 5 standard deviations
+    kept = y != 0
+    cd = torch.float64 if dtype == torch.float64 else torch.float32  # the kernel's arithmetic, one rounding
+    want = (x[kept].to(cd) * torch.tensor(1 / (1 - p), dtype=cd)).to(dtype)
+    torch.testing.assert_close(y[kept], want, rtol=0, atol=0)
+    # no structure: the mask's row and column means look like independent draws
+    rows = (y == 0).double().mean(1)
+    assert abs(rows.mean().item() - p) < 0.01 and rows.std().item() < 3 * math.sqrt(p * (1 - p) / 1000)
+
+
+def test_backward_applies_the_forward_mask_and_scale() -> None:
+    torch.manual_seed(1)
+    x = torch.randn(64, 129, dtype=torch.float64, requires_grad=True)
+    y = dropout(x, 0.3, backend="compiled")
+    g = torch.randn_like(y)
+    y.backward(g)
+    mask = (y != 0).double()
+    torch.testing.assert_close(x.grad, g * mask / 0.7)
+    # with its seed fixed the op is a fixed linear map, so gradcheck applies
+    assert torch.autograd.gradcheck(lambda t: _CompiledDropout.apply(t, 0.3, 12345),
+                                    (torch.randn(5, 7, dtype=torch.float64, requires_grad=True),))
+
+
+def test_masks_follow_the_torch_seed_and_not_the_thread_count() -> None:
+    x = torch.randn(1 << 18)
+    torch.manual_seed(3)
+    a = dropout(x, 0.2, backend="compiled")
+    b = dropout(x, 0.2, backend="compiled")  # the next draw of the stream: another mask
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        torch.manual_seed(3)
+        a1 = dropout(x, 0.2, backend="compiled")
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(a, a1)
+    assert not torch.equal(a == 0, b == 0)
+
+
+def test_identity_outside_training_and_at_p_zero_and_zeros_at_p_one() -> None:
+    x = torch.randn(10, 10, requires_grad=True)
+    assert dropout(x, 0.5, training=False) is x
+    assert dropout(x, 0.0) is x
+    assert torch.equal(dropout(x, 1.0), torch.zeros_like(x))
+    m = Dropout(0.5).eval()
+    assert m(x) is x
+    with pytest.raises(ValueError, match=r"dropout probability must be in \[0, 1\], got 1.5"):
+        dropout(x, 1.5)
+    with pytest.raises(ContractError, match="backend must be one of"):
+        dropout(x, 0.5, backend="cuda")
+
+
+def test_keeps_nan_like_the_mask_multiply_and_handles_strided_inputs() -> None:
+    x = torch.randn(40, 60).t()  # non-contiguous
+    x[0, :] = float("nan")
+    torch.manual_seed(0)
+    y = dropout(x, 0.5, backend="compiled")
+    assert y.shape == x.shape and torch.isnan(y[0]).all()  # NaN * 0 stays NaN, as in F.dropout
+    torch.manual_seed(0)
+    assert torch.equal(dropout(x.contiguous(), 0.5, backend="compiled")[1:], y[1:])
+
+
+def test_other_dtypes_and_a_missing_compiler_fall_back_to_torch(monkeypatch: pytest.MonkeyPatch) -> None:
+    x = torch.ones(1000, dtype=torch.float16)
+    torch.manual_seed(0)
+    want = F.dropout(x, 0.5, training=True)
+    torch.manual_seed(0)
+    assert torch.equal(dropout(x, 0.5), want)  # float16 has no kernel: PyTorch's own dropout, same stream
+    monkeypatch.setattr(kernels, "_STATE", kernels.KernelState())
+    monkeypatch.setenv("CXX", "/nonexistent/c++")
+    monkeypatch.setenv("VG3S_CACHE_DIR", "/nonexistent-dir")
+    x = torch.ones(1000)
+    torch.manual_seed(0)
+    want = F.dropout(x, 0.5, training=True)
+    with pytest.warns(RuntimeWarning, match="dropout use their slower pure-PyTorch paths"):
+        torch.manual_seed(0)
+        assert torch.equal(Dropout(0.5)(x), want)
+    with pytest.raises(ContractError, match="could not be built"):
+        dropout(x, 0.5, backend="compiled")
+
+
+def test_is_an_nn_dropout_with_its_backend_in_the_repr() -> None:
+    m = Dropout(0.1, backend="torch")
+    assert isinstance(m, torch.nn.Dropout) and m.p == 0.1
+    assert repr(m) == "Dropout(p=0.1, backend='torch')"
+    assert not list(m.parameters()) and not m.state_dict()
