@@ -14,6 +14,7 @@ from vg3s.occupancy.deformable import (
     DeformableAggregation,
     KeyPointGenerator,
     Pairs,
+    SamplingLevels,
     _FusedSampling,
     aggregate,
     project_points,
@@ -128,6 +129,25 @@ def test_compiled_and_torch_sampling_agree_in_float32() -> None:
         results.append((out, *torch.autograd.grad(out, [*levels, uv, w], grad)))
     for a, b in zip(*results):
         assert torch.allclose(a.detach(), b.detach(), rtol=1e-4, atol=1e-4 * float(a.detach().abs().max()))
+
+
+@pytest.mark.parametrize("backend", ["compiled", "torch"])
+def test_shared_sampling_levels_convert_once_and_give_the_same_values_and_gradients(backend: str) -> None:
+    """Two aggregations (two blocks) over one SamplingLevels equal two over the plain list, gradients summed."""
+    levels, uv, valid, w = _sampling_problem(1, 3, 40, 5, 2, 8, [(6, 9), (3, 5)], torch.float64, seed=5)
+    shared = SamplingLevels(levels)
+    pairs = Pairs.from_projection(uv, valid)
+    got = aggregate(shared, pairs, w, 40, backend) + 2 * aggregate(shared, pairs, w * 0.5, 40, backend)
+    pairs = Pairs.from_projection(uv, valid)  # a second graph
+    want = aggregate(levels, pairs, w, 40, backend) + 2 * aggregate(levels, pairs, w * 0.5, 40, backend)
+    assert len(shared._converted) == 1  # one (dtype, layout) copy, made by the first call
+    maps = shared.converted(torch.float64, channels_last=backend == "compiled")
+    assert all(m is c for m, c in zip(maps, next(iter(shared._converted.values()))))
+    grad = torch.randn(got.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+    inputs = [*levels, uv, w]
+    for a, b in zip(torch.autograd.grad(got, inputs, grad), torch.autograd.grad(want, inputs, grad)):
+        torch.testing.assert_close(a, b)
+    torch.testing.assert_close(got, want)
 
 
 def test_compiled_sampling_forward_does_not_depend_on_the_thread_count() -> None:

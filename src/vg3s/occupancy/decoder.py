@@ -24,6 +24,7 @@ from vg3s.interfaces import ContractError, FeaturePyramid, GaussianSet, VoxelGri
 
 from .anchors import AnchorSpace
 from .config import DecoderConfig, DecoderConfigError
+from .deformable import SamplingLevels
 from .encoder import EncoderBlock
 from .layers import AnchorEncoder
 from .lifter import GaussianLifter
@@ -118,14 +119,15 @@ class GaussianDecoder(nn.Module):
         anchor, depth_logits = self.lifter(pyramid.levels, lidar2img, image_size)
         feature = anchor.new_zeros(*anchor.shape[:2], self.cfg.dim)
         embed = self.anchor_encoder(anchor)
+        levels = SamplingLevels(pyramid.levels)  # every block samples it: convert it once
         outputs = []
         recompute = self.cfg.grad_checkpoint and self.training and torch.is_grad_enabled()
         for i, block in enumerate(self.blocks):
             if recompute:  # the RNG state is replayed, so dropout masks match the plain forward
-                feature, anchor = checkpoint(block, feature, anchor, embed, pyramid.levels, lidar2img, image_size,
+                feature, anchor = checkpoint(block, feature, anchor, embed, levels, lidar2img, image_size,
                                              use_reentrant=False)
             else:
-                feature, anchor = block(feature, anchor, embed, pyramid.levels, lidar2img, image_size)
+                feature, anchor = block(feature, anchor, embed, levels, lidar2img, image_size)
             outputs.append(self.space.gaussians(anchor))
             if i + 1 < len(self.blocks):
                 embed = self.anchor_encoder(anchor)

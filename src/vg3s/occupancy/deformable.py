@@ -32,7 +32,8 @@ from .anchors import quaternion_to_rotation, safe_sigmoid
 from .kernels import KERNEL_DTYPES, dtype_suffix, load_library, use_compiled
 from .layers import linear_relu_ln
 
-__all__ = ["KeyPointGenerator", "project_points", "Pairs", "segment_softmax", "aggregate", "DeformableAggregation"]
+__all__ = ["KeyPointGenerator", "project_points", "Pairs", "segment_softmax", "SamplingLevels", "aggregate",
+           "DeformableAggregation"]
 
 
 class KeyPointGenerator(nn.Module):
@@ -140,12 +141,48 @@ def segment_softmax(logits: Tensor, keep: Tensor, segment: Tensor, num_segments:
     return (e / torch.where(denom > 0, denom, torch.ones_like(denom))).view(n, l, g)
 
 
+class SamplingLevels(list):
+    """The pyramid levels ``[B, S, D, h, w]`` (a plain list of them) plus the copies the samplers read.
+
+    Both sampling paths read converted maps: float32 (the levels are bf16 under autocast), and for the
+    compiled kernel channels-last ``[B * S, h, w, D]`` (a transpose of every level). The decoder's blocks
+    all sample the same pyramid, so the decoder wraps it once per forward and :func:`aggregate` converts
+    each (dtype, layout) once and reuses it: at the paper size the cast and transpose cost ~0.16 s per
+    block forward and as much again in backward, and one shared copy stands in for one saved per block.
+    Gradients of all blocks accumulate on the shared copy and flow back through one conversion.
+    """
+
+    def __init__(self, levels: list[Tensor]) -> None:
+        super().__init__(levels)
+        self._converted: dict[tuple[torch.dtype, bool], list[Tensor]] = {}
+
+    def converted(self, dtype: torch.dtype, channels_last: bool) -> list[Tensor]:
+        """The levels as ``dtype``: ``[B * S, h, w, D]`` contiguous if ``channels_last``, else ``[B * S, D, h, w]``."""
+        key = (dtype, channels_last)
+        if key not in self._converted:
+            self._converted[key] = _convert(self, dtype, channels_last)
+        return self._converted[key]
+
+
+def _convert(levels: list[Tensor], dtype: torch.dtype, channels_last: bool) -> list[Tensor]:
+    if channels_last:  # a tap reads D contiguous values
+        return [x.to(dtype).permute(0, 1, 3, 4, 2).flatten(0, 1).contiguous() for x in levels]
+    return [x.to(dtype).flatten(0, 1) for x in levels]
+
+
+def _sampling_maps(levels: list[Tensor], dtype: torch.dtype, channels_last: bool) -> list[Tensor]:
+    if isinstance(levels, SamplingLevels):
+        return levels.converted(dtype, channels_last)
+    return _convert(levels, dtype, channels_last)
+
+
 def aggregate(levels: list[Tensor], pairs: Pairs, weights: Tensor, num_gaussians: int,
               backend: str = "auto") -> Tensor:
     """``sum_{s, l, p} weights * grid_sample(level l of camera s, uv)`` per Gaussian and group.
 
     Args:
-        levels: ``L`` feature maps ``[B, S, D, h_l, w_l]``.
+        levels: ``L`` feature maps ``[B, S, D, h_l, w_l]``; a :class:`SamplingLevels` converts them once
+            for all calls.
         pairs: the valid pairs (``n``).
         weights: ``[n, L, G]`` attention weights.
         num_gaussians: ``A``.
@@ -159,8 +196,7 @@ def aggregate(levels: list[Tensor], pairs: Pairs, weights: Tensor, num_gaussians
     n, _, g = weights.shape
     compiled = use_compiled(backend, weights.device, "deformable sampling")
     if compiled and pairs.uv.dtype in KERNEL_DTYPES and g <= _KERNEL_MAX_GROUPS and n > 0:
-        # channels-last maps: a tap reads D contiguous values; float32 even under autocast
-        maps = [x.to(pairs.uv.dtype).permute(0, 1, 3, 4, 2).flatten(0, 1).contiguous() for x in levels]
+        maps = _sampling_maps(levels, pairs.uv.dtype, channels_last=True)  # float32 even under autocast
         out = _FusedSampling.apply(pairs.b * s + pairs.s, pairs.gaussian(num_gaussians), b * num_gaussians,
                                    pairs.uv.contiguous(), weights.to(pairs.uv.dtype).contiguous(), *maps)
         return out.view(b, num_gaussians, d)
@@ -169,8 +205,7 @@ def aggregate(levels: list[Tensor], pairs: Pairs, weights: Tensor, num_gaussians
         return out.view(b, num_gaussians, d)
     grids = (2 * pairs.uv - 1).split(pairs.counts)  # grid_sample's [-1, 1] convention
     total = 0
-    for lvl, x in enumerate(levels):
-        maps = x.to(pairs.uv.dtype).flatten(0, 1)  # [B*S, D, h, w]; float32 even under autocast
+    for lvl, maps in enumerate(_sampling_maps(levels, pairs.uv.dtype, channels_last=False)):  # [B*S, D, h, w]
         sampled = torch.cat([F.grid_sample(maps[c:c + 1], grid.view(1, -1, 1, 2), mode="bilinear",
                                            padding_mode="zeros", align_corners=False)[0, :, :, 0].t()
                              for c, grid in enumerate(grids) if grid.shape[0] > 0])  # [n, D]
