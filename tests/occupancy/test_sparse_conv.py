@@ -65,14 +65,16 @@ def test_compiled_kernel_passes_gradcheck() -> None:
         lambda x, k, b: _CompiledSubMConv.apply(x, k, b, rules.start, rules.out_rows, rules.in_rows), (x, kern, bias))
 
 
-@pytest.mark.parametrize(("c_in", "c_out"), [(64, 64), (128, 128), (24, 40)])
-def test_compiled_and_torch_backends_agree_in_float32(c_in: int, c_out: int) -> None:
-    # 64 and 128 output channels take the kernel's register-blocked path, 40 its generic one
+@pytest.mark.parametrize(("c_in", "c_out", "dtype"), [(64, 64, torch.float32), (128, 128, torch.float32),
+                                                      (24, 40, torch.float32), (8, 32, torch.float64)])
+def test_compiled_and_torch_backends_agree(c_in: int, c_out: int, dtype: torch.dtype) -> None:
+    # 64 and 128 output channels take the kernel's register-blocked paths (forward and weight gradient), 40 its
+    # generic ones; float64 with C_out = 32 (four 8-double vectors) the blocked weight gradient in double
     vox = _random_sites(2000, (20, 20, 4), seed=3)
     rules = build_rulebook(vox, 5)
-    conv = SubMConv3d(c_in, c_out, 5)
-    x = torch.randn(vox.num_sites, c_in, requires_grad=True)
-    grad = torch.randn(vox.num_sites, c_out)
+    conv = SubMConv3d(c_in, c_out, 5).to(dtype)
+    x = torch.randn(vox.num_sites, c_in, dtype=dtype, requires_grad=True)
+    grad = torch.randn(vox.num_sites, c_out, dtype=dtype)
     results = []
     for backend in BACKENDS:
         out = conv(x, rules, backend)

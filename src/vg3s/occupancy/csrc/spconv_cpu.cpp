@@ -14,9 +14,10 @@
 // Parallel layout: `apply` splits the output rows into contiguous ranges, one per thread, and walks the
 // offsets in order (one W[k], 64 KB at C = 128, stays in L2 while its pairs stream by), so no two threads
 // write the same row and the result does not depend on the thread count. `weight_grad` gives whole offsets
-// to threads (no two write the same G[k]) and takes its pairs four at a time, so each G row is loaded and
-// stored once per four rank-1 updates. Rows are accumulated in a local buffer of compile-time width when
-// C_out is 64 or 128 (registers), else in place.
+// to threads (no two write the same G[k]) and, when C_in % 4 == 0 and C_out is a multiple of four vectors,
+// accumulates G in 4 x (4 vectors) register tiles over chunks of 128 pairs (the previous layout, four rank-1
+// updates streamed through each 64 KB G[k], was bound by moving G through L2: 2x slower). `apply` keeps its
+// rows in a local buffer of compile-time width when C_out is 64 or 128 (registers), else in place.
 
 #include <algorithm>
 #include <cstdint>
@@ -126,42 +127,72 @@ void apply(int64_t rows, int cin, int cout, int K, const int64_t* start, const i
     apply_rows<T, 0>(rows, cin, cout, K, start, out_rows, in_rows, x, w, out, nthreads);
 }
 
+// G[a0 .. a0 + 4) x [c0 .. c0 + 4 vectors) += sum over pairs p in [pb, pe) of x[in_p][a0 + r] * grad_out[out_p][c]:
+// the 4 x 4-vector tile stays in 16 registers for the whole chunk of pairs, so each pair costs 4 broadcasts and
+// 4 vector loads for 16 FMAs, and G is loaded and stored once per chunk. Written with GCC vector types: with
+// plain loops and `omp simd` GCC unrolled-and-jammed the pair loop and left the column loop scalar (6x slower).
+template <typename T>
+inline void weight_grad_tile(const T* __restrict x, const T* __restrict grad_out, const int64_t* __restrict in_rows,
+                             const int64_t* __restrict out_rows, int64_t pb, int64_t pe, int cin, int cout, int a0,
+                             int c0, T* __restrict g) {
+  typedef T V __attribute__((vector_size(64), aligned(alignof(T))));  // one 64-byte vector, unaligned access
+  constexpr int L = 64 / static_cast<int>(sizeof(T));
+  V acc[4][4];
+  for (int r = 0; r < 4; ++r)
+    for (int v = 0; v < 4; ++v) acc[r][v] = *reinterpret_cast<const V*>(g + (a0 + r) * cout + c0 + v * L);
+  for (int64_t p = pb; p < pe; ++p) {
+    const T* xr = x + in_rows[p] * cin + a0;
+    const T* gr = grad_out + out_rows[p] * cout + c0;
+    V go[4];
+    for (int v = 0; v < 4; ++v) go[v] = *reinterpret_cast<const V*>(gr + v * L);
+    for (int r = 0; r < 4; ++r) {
+      const T s = xr[r];
+      for (int v = 0; v < 4; ++v) acc[r][v] += s * go[v];
+    }
+  }
+  for (int r = 0; r < 4; ++r)
+    for (int v = 0; v < 4; ++v) *reinterpret_cast<V*>(g + (a0 + r) * cout + c0 + v * L) = acc[r][v];
+}
+
+// G[k] += sum over offset k's pairs of x[i]^T grad_out[o], one pair at a time (any widths)
+template <typename T>
+void weight_grad_rows(const T* x, const T* grad_out, const int64_t* in_rows, const int64_t* out_rows, int64_t pb,
+                      int64_t pe, int cin, int cout, T* g) {
+  for (int64_t p = pb; p < pe; ++p) {
+    const T* xp = x + in_rows[p] * cin;
+    const T* gp = grad_out + out_rows[p] * cout;
+    for (int a = 0; a < cin; ++a) {
+      const T s = xp[a];
+      T* gr = g + static_cast<int64_t>(a) * cout;
+#pragma omp simd
+      for (int c = 0; c < cout; ++c) gr[c] += s * gp[c];
+    }
+  }
+}
+
 template <typename T>
 void weight_grad(int cin, int cout, int K, const int64_t* start, const int64_t* out_rows, const int64_t* in_rows,
                  const T* x, const T* grad_out, T* grad_w, int nthreads) {
-  // offsets to threads, largest first onto the least-loaded thread
+  constexpr int PW = 4 * 64 / static_cast<int>(sizeof(T));
+  // chunks of 128 pairs: their grad_out panels (128 x PW values, 32 KB) stay in L1 across the cin / 4 tiles
+  constexpr int64_t kChunk = 128;
+  const bool tiled = cin % 4 == 0 && cout % PW == 0;
+  // offsets to threads, largest first onto the least-loaded thread (no two threads write the same G[k])
   const std::vector<int> owner = vg3s::assign_largest_first(start, K, nthreads);
-  run_threads(nthreads, [&](int tid) {
+  run_threads(nthreads, [=, &owner](int tid) {
     for (int k = 0; k < K; ++k) {
       if (owner[k] != tid) continue;
       T* g = grad_w + static_cast<int64_t>(k) * cin * cout;
       std::fill(g, g + static_cast<int64_t>(cin) * cout, static_cast<T>(0));
-      int64_t p = start[k];
-      for (; p + 4 <= start[k + 1]; p += 4) {
-        const T* x0 = x + in_rows[p] * cin;
-        const T* x1 = x + in_rows[p + 1] * cin;
-        const T* x2 = x + in_rows[p + 2] * cin;
-        const T* x3 = x + in_rows[p + 3] * cin;
-        const T* g0 = grad_out + out_rows[p] * cout;
-        const T* g1 = grad_out + out_rows[p + 1] * cout;
-        const T* g2 = grad_out + out_rows[p + 2] * cout;
-        const T* g3 = grad_out + out_rows[p + 3] * cout;
-        for (int a = 0; a < cin; ++a) {
-          const T s0 = x0[a], s1 = x1[a], s2 = x2[a], s3 = x3[a];
-          T* gr = g + static_cast<int64_t>(a) * cout;
-#pragma omp simd
-          for (int c = 0; c < cout; ++c) gr[c] += s0 * g0[c] + s1 * g1[c] + s2 * g2[c] + s3 * g3[c];
-        }
+      if (!tiled) {
+        weight_grad_rows(x, grad_out, in_rows, out_rows, start[k], start[k + 1], cin, cout, g);
+        continue;
       }
-      for (; p < start[k + 1]; ++p) {
-        const T* xp = x + in_rows[p] * cin;
-        const T* gp = grad_out + out_rows[p] * cout;
-        for (int a = 0; a < cin; ++a) {
-          const T s = xp[a];
-          T* gr = g + static_cast<int64_t>(a) * cout;
-#pragma omp simd
-          for (int c = 0; c < cout; ++c) gr[c] += s * gp[c];
-        }
+      for (int64_t pb = start[k]; pb < start[k + 1]; pb += kChunk) {
+        const int64_t pe = std::min(start[k + 1], pb + kChunk);
+        for (int c0 = 0; c0 < cout; c0 += PW)
+          for (int a0 = 0; a0 < cin; a0 += 4)
+            weight_grad_tile(x, grad_out, in_rows, out_rows, pb, pe, cin, cout, a0, c0, g);
       }
     }
   });
