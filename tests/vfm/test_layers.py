@@ -164,3 +164,19 @@ def test_linear_act_keeps_the_module_path_for_training_float32_and_uncast_inputs
         torch.testing.assert_close(linear_act(fp32, x, "silu"), F.silu(fp32(x)))
     with pytest.raises(ValueError, match="unknown activation 'tanh'"):
         linear_act(fp32, x, "tanh")
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_rope_no_graph_fast_path_equals_the_graph_path(dtype):
+    """Frozen VFMs rotate into a preallocated output; the autograd path must give the same values."""
+    x = torch.randn(2, 3, 10, 16, generator=torch.Generator().manual_seed(0)).to(dtype)
+    table = VGGTRope2D(16).table(2, 4, 2)  # 2 special tokens + a 2 x 4 patch grid
+    with torch.no_grad():
+        fast = apply_rope(x, table)
+    xg = x.clone().requires_grad_()
+    slow = apply_rope(xg, table)
+    tol = {"rtol": 1e-6, "atol": 1e-6} if dtype == torch.float32 else {"rtol": 2e-2, "atol": 2e-2}
+    torch.testing.assert_close(fast, slow.detach(), **tol)
+    torch.testing.assert_close(fast[..., :2, :], x[..., :2, :])  # special tokens unrotated
+    slow.float().square().sum().backward()
+    torch.testing.assert_close(xg.grad.float(), 2 * x.float(), rtol=3e-2, atol=3e-2)  # a rotation keeps norms
