@@ -135,13 +135,17 @@ def bench_fps() -> None:
     pts = torch.randn(n, 3) * 20
     counts = torch.tensor([n])
     t_exact = best(lambda: farthest_point_sampling(pts[None], counts, k, "compiled"), repeats=1)
+    wall = time.perf_counter()
+    farthest_point_sampling(pts[None], counts, k, "compiled")  # one lone sample: split over the threads
+    wall = time.perf_counter() - wall
     t_torch = best(lambda: farthest_point_sampling(pts[None], counts, k, "torch"), repeats=1)
     same = torch.equal(farthest_point_sampling(pts[None], counts, k, "compiled"),
                        farthest_point_sampling(pts[None], counts, k, "torch"))
     parts = pts[torch.randperm(n)].view(8, n // 8, 3)
     t_sub = best(lambda: farthest_point_sampling(parts, torch.full((8,), n // 8), k // 8), repeats=1)
-    print(f"FPS {n} -> {k} points, exact: compiled {t_exact:.2f} s, torch loop {t_torch:.2f} s, ratio "
-          f"{t_torch / t_exact:.1f}x, same picks {same}; fps_subsets=8 (compiled) {t_sub:.2f} s")
+    print(f"FPS {n} -> {k} points, exact: compiled {t_exact:.2f} s ({wall:.2f} s wall on {torch.get_num_threads()} "
+          f"thread(s)), torch loop {t_torch:.2f} s, ratio {t_torch / t_exact:.1f}x, same picks {same}; "
+          f"fps_subsets=8 (compiled) {t_sub:.2f} s")
 
 
 def bench_decoder(skip_paper: bool) -> None:

@@ -63,6 +63,24 @@ def test_compiled_fps_picks_equal_the_torch_loop() -> None:
                        farthest_point_sampling(pts, counts, 1500, "torch"))
 
 
+def test_compiled_fps_split_over_threads_picks_what_one_thread_and_the_torch_loop_pick() -> None:
+    """A lone sample of >= 32 k points is split over two threads (a barrier per pick); ties included."""
+    torch.manual_seed(2)
+    pts = torch.randn(1, 40000, 3) * 20
+    pts[0, 30000:30100] = pts[0, 5:105]  # duplicates in the other thread's part: tie-breaking by first index
+    counts = torch.tensor([40000])
+    threads = torch.get_num_threads()
+    try:
+        picks = []
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)
+            picks.append(farthest_point_sampling(pts, counts, 600, "compiled"))
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(picks[0], picks[1]) and torch.equal(picks[0], picks[2])
+    assert torch.equal(picks[0], farthest_point_sampling(pts, counts, 600, "torch"))
+
+
 def test_pixel_rays_project_back_to_pixel_centres() -> None:
     rig = surround_rig(1, 2, IMAGE)
     depths = torch.tensor([2.0, 7.5])
