@@ -72,7 +72,9 @@ class HGFA(Adapter):
             t = self.tatr[k](self.gatf[k](self._group(tokens, k)))  # [B, S, L, D_V]
             # [B*S, D_V, h, w] as a channels-last view (no copy): the 1x1 convs run on it directly
             f = self.lsfp[k](t.reshape(b * s, h, w, -1).permute(0, 3, 1, 2))
-            levels.append(f.reshape(b, s, *f.shape[1:]).contiguous())  # [B, S, D, h_k, w_k]
+            # [B, S, D, h_k, w_k], left in the convs' channels-last memory: the decoder's sampling kernel reads
+            # channels-last maps, so making it contiguous here cost a transpose each way per level and pass
+            levels.append(f.unflatten(0, (b, s)))
         return FeaturePyramid(levels, list(self.plan.level_strides))
 
     def fusion_weights(self, tokens: VFMTokens) -> list[Tensor]:
