@@ -14,7 +14,8 @@ Modes, measured in the same run:
   SDPA attention, only the current frame's patch tokens kept per layer;
 * ``reference`` -- the official inference recipe on the same module: float32 weights under
   ``torch.autocast(bfloat16)`` (what VGGT's README and DVGT do), so every weight is re-cast on every
-  forward. ``--reference fp32`` measures plain float32 instead.
+  forward. ``--reference fp32`` measures plain float32 instead, ``--reference unfused`` the default
+  build with the fused bias + activation linears switched off (``vg3s.vfm.layers.linear.fused_linears``).
 
 Every case runs in its own subprocess on ``--threads`` threads. After building, the process resets its
 peak-RSS counter (``/proc/self/clear_refs``), runs one warm-up forward (oneDNN kernel set-up) and then
@@ -50,6 +51,8 @@ FAMILIES = {  # name -> (builder path, official variant)
 NATIVE = (900, 1600)  # nuScenes camera images
 DEMO_SIZE = (112, 224)
 TARGET_S, TARGET_GB = 16.0, 6.0
+REFERENCES = {"reference": "fp32 weights + bf16 autocast", "fp32": "plain fp32",
+              "unfused": "the vg3s build without the fused linears"}
 
 
 def _peak_rss_gb() -> float:
@@ -64,6 +67,8 @@ def run_case(family: str, scale: str, mode: str, reps: int, threads: int) -> dic
     """Build one VFM, time it and return the figures (runs inside the child process)."""
     import importlib
 
+    from vg3s.vfm.layers.linear import fused_linears
+
     torch.set_num_threads(threads)
     target, official = FAMILIES[family]
     module, fn = target.split(":")
@@ -72,20 +77,22 @@ def run_case(family: str, scale: str, mode: str, reps: int, threads: int) -> dic
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         extra = {"frozen": True} if family == "resnet101" else {}
-        vfm = build(variant=variant, compute_dtype="bfloat16" if mode == "vg3s" else "float32", **extra)
+        vfm = build(variant=variant, compute_dtype="bfloat16" if mode in ("vg3s", "unfused") else "float32",
+                    **extra)
     if mode == "reference" and family != "resnet101":  # the ResNet has no cast-once path: compare with fp32
         vfm.compute_dtype = "bfloat16"  # float32 weights under bf16 autocast, the official recipe
     h, w = vfm.preferred_image_size(NATIVE) if scale == "paper" else DEMO_SIZE
     images = torch.rand(1, 1, 6, 3, h, w, generator=torch.Generator().manual_seed(0))
     with open("/proc/self/clear_refs", "w") as f:  # reset the peak-RSS counter: measure the forwards only
         f.write("5")
-    vfm(images)  # warm-up
     walls, cpus = [], []
-    for _ in range(reps):
-        t0, c0 = time.perf_counter(), time.process_time()
-        tokens = vfm(images)
-        walls.append(time.perf_counter() - t0)
-        cpus.append((time.process_time() - c0) / threads)
+    with fused_linears(mode != "unfused"):
+        vfm(images)  # warm-up
+        for _ in range(reps):
+            t0, c0 = time.perf_counter(), time.process_time()
+            tokens = vfm(images)
+            walls.append(time.perf_counter() - t0)
+            cpus.append((time.process_time() - c0) / threads)
     best = min(range(reps), key=walls.__getitem__)
     return {"family": family, "variant": variant, "scale": scale, "mode": mode, "size": [h, w],
             "layers": len(tokens.layers), "dim": tokens.layers[0].shape[-1], "wall_s": walls[best],
@@ -105,7 +112,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", choices=("demo", "paper"), help="run one input scale only")
     ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES))
-    ap.add_argument("--reference", choices=("autocast", "fp32"), default="autocast")
+    ap.add_argument("--reference", choices=("autocast", "fp32", "unfused"), default="autocast")
     ap.add_argument("--reps", type=int, default=0,
                     help="timed forwards per case (default: demo 10, paper 1; RESULTS.md uses 3)")
     ap.add_argument("--threads", type=int, default=2)
@@ -114,10 +121,10 @@ def main() -> None:
     if args.case:
         print(json.dumps(run_case(*args.case, reps=max(args.reps, 1), threads=args.threads)))
         return
-    ref_mode = "reference" if args.reference == "autocast" else "fp32"
+    ref_mode = {"autocast": "reference", "fp32": "fp32", "unfused": "unfused"}[args.reference]
     scales = [args.only] if args.only else ["demo", "paper"]
     print(f"torch {torch.__version__}, {args.threads} threads, reference = "
-          f"{'fp32 weights + bf16 autocast' if ref_mode == 'reference' else 'plain fp32'}")
+          f"{REFERENCES[ref_mode]}")
     print("| VFM | input | N x D_V | vg3s wall / cpu | vg3s peak | reference wall / cpu | reference peak "
           "| speed-up (wall / cpu) | load |")
     print("|---|---|---|---|---|---|---|---|---|")

@@ -28,9 +28,10 @@ def test_drops_a_fraction_p_and_scales_the_rest(dtype: torch.dtype, p: float) ->
     cd = torch.float64 if dtype == torch.float64 else torch.float32  # the kernel's arithmetic, one rounding
     want = (x[kept].to(cd) * torch.tensor(1 / (1 - p), dtype=cd)).to(dtype)
     torch.testing.assert_close(y[kept], want, rtol=0, atol=0)
-    # no structure: the mask's row and column means look like independent draws
-    rows = (y == 0).double().mean(1)
-    assert abs(rows.mean().item() - p) < 0.01 and rows.std().item() < 3 * math.sqrt(p * (1 - p) / 1000)
+    # no structure: the drop rates of rows and of columns scatter like independent draws
+    for dim, size in ((1, 1000), (0, 300)):
+        rates = (y == 0).double().mean(dim)
+        assert abs(rates.mean().item() - p) < 0.01 and rates.std().item() < 1.5 * math.sqrt(p * (1 - p) / size)
 
 
 def test_backward_applies_the_forward_mask_and_scale() -> None:
@@ -41,9 +42,10 @@ def test_backward_applies_the_forward_mask_and_scale() -> None:
     y.backward(g)
     mask = (y != 0).double()
     torch.testing.assert_close(x.grad, g * mask / 0.7)
-    # with its seed fixed the op is a fixed linear map, so gradcheck applies
-    assert torch.autograd.gradcheck(lambda t: _CompiledDropout.apply(t, 0.3, 12345),
-                                    (torch.randn(5, 7, dtype=torch.float64, requires_grad=True),))
+    # with its seed fixed the op is a fixed linear map, so gradcheck (and gradgradcheck) apply
+    t = torch.randn(5, 7, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda u: _CompiledDropout.apply(u, 0.3, 12345), (t,))
+    assert torch.autograd.gradgradcheck(lambda u: _CompiledDropout.apply(u, 0.3, 12345), (t,))
 
 
 def test_masks_follow_the_torch_seed_and_not_the_thread_count() -> None:

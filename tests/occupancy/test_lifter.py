@@ -64,21 +64,34 @@ def test_compiled_fps_picks_equal_the_torch_loop() -> None:
 
 
 def test_compiled_fps_split_over_threads_picks_what_one_thread_and_the_torch_loop_pick() -> None:
-    """A lone sample of >= 32 k points is split over two threads (a barrier per pick); ties included."""
+    """A lone sample of >= 32 k points is split over the threads (a barrier per pick), here 1, 2 and 3 parts."""
     torch.manual_seed(2)
-    pts = torch.randn(1, 40000, 3) * 20
-    pts[0, 30000:30100] = pts[0, 5:105]  # duplicates in the other thread's part: tie-breaking by first index
-    counts = torch.tensor([40000])
+    pts = torch.randn(1, 50000, 3) * 20
+    pts[0, 20000] = pts[0, 45000] = torch.tensor([500.0, 500.0, 500.0])  # a tie across parts: the first wins
+    counts = torch.tensor([50000])
     threads = torch.get_num_threads()
     try:
         picks = []
-        for n in (1, 2, 3):
+        for n in (1, 2, 3):  # 50,000 points allow up to 3 parts of >= 16,384
             torch.set_num_threads(n)
-            picks.append(farthest_point_sampling(pts, counts, 600, "compiled"))
+            picks.append(farthest_point_sampling(pts, counts, 400, "compiled"))
     finally:
         torch.set_num_threads(threads)
+    assert picks[0][0, 1] == 20000 and 45000 not in picks[0][0, :2].tolist()
     assert torch.equal(picks[0], picks[1]) and torch.equal(picks[0], picks[2])
-    assert torch.equal(picks[0], farthest_point_sampling(pts, counts, 600, "torch"))
+    assert torch.equal(picks[0], farthest_point_sampling(pts, counts, 400, "torch"))
+
+
+@pytest.mark.parametrize("backend", ["compiled", "torch"])
+def test_fps_rejects_non_finite_points_and_handles_zero_picks(backend: str) -> None:
+    pts = torch.randn(2, 10, 3)
+    counts = torch.tensor([10, 10])
+    assert farthest_point_sampling(pts, counts, 0, backend).shape == (2, 0)
+    pts[1, 4, 2] = float("nan")
+    with pytest.raises(ValueError, match="NaN/inf point coordinates"):
+        farthest_point_sampling(pts, counts, 3, backend)
+    with pytest.raises(ValueError, match="k >= 0"):
+        farthest_point_sampling(pts, counts, -1, backend)
 
 
 def test_pixel_rays_project_back_to_pixel_centres() -> None:

@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from vg3s.vfm.layers import Attention, DINOv3Rope, LinearKMaskedBias, SwiGLUFFN, VGGTRope2D, apply_rope, make_ffn
-from vg3s.vfm.layers.linear import ACTIVATIONS, fused_path, linear_act
+from vg3s.vfm.layers.linear import ACTIVATIONS, fused_linears, fused_path, linear_act
 
 
 def _official_vggt_rope(x: torch.Tensor, pos: torch.Tensor, freq: float = 100.0) -> torch.Tensor:
@@ -114,7 +114,9 @@ def test_mlp_gelu_in_place_without_autograd_matches_the_graph_path():
     assert x.grad is not None and torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
 
 
-needs_onednn = pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason="PyTorch built without oneDNN")
+needs_onednn = pytest.mark.skipif(not (torch.backends.mkldnn.is_available()
+                                      and torch.ops.mkldnn._is_mkldnn_bf16_supported()),
+                                  reason="no oneDNN bf16 kernels (no oneDNN, or a CPU without AVX-512 bf16)")
 
 
 def _bf16_linear(cls: type[nn.Linear] = nn.Linear) -> nn.Linear:
@@ -137,7 +139,7 @@ def test_linear_act_fused_path_matches_the_float32_formula(act, cls, input_dtype
     ref = F.linear(x.bfloat16().float(), lin.weight.float(), bias)
     ref = {"none": ref, "gelu": F.gelu(ref), "silu": F.silu(ref)}[act]
     with torch.no_grad(), torch.autocast("cpu", torch.bfloat16):
-        assert fused_path(x.to(input_dtype), lin.weight)
+        assert fused_path(lin, x.to(input_dtype))
         got = linear_act(lin, x.to(input_dtype), act)
         unfused = {"none": lambda y: y, "gelu": F.gelu, "silu": F.silu}[act](lin(x.to(input_dtype)))
     assert got.dtype == torch.bfloat16 and got.shape == (2, 37, 96)
@@ -152,18 +154,35 @@ def test_linear_act_fused_path_matches_the_float32_formula(act, cls, input_dtype
 def test_linear_act_keeps_the_module_path_for_training_float32_and_uncast_inputs():
     lin = _bf16_linear()
     x = torch.randn(3, 64)
-    assert not fused_path(x, lin.weight)  # float32 input, no autocast: F.linear would refuse it too
+    assert not fused_path(lin, x)  # float32 input, no autocast: F.linear would refuse it too
+    with torch.no_grad(), torch.autocast("cpu", torch.bfloat16):
+        assert not fused_path(lin, x.double())  # autocast does not cast float64: F.linear raises, so must we
     with torch.autocast("cpu", torch.bfloat16):
-        assert not fused_path(x.requires_grad_(), lin.weight)  # autograd needs the graph path
+        assert not fused_path(lin, x.requires_grad_())  # autograd needs the graph path
         y = linear_act(lin, x, "gelu")
         y.float().sum().backward()
     assert x.grad is not None and x.grad.abs().sum() > 0
+    frozen_w = _bf16_linear()
+    frozen_w.weight.requires_grad_(False)  # a trainable bias on a frozen weight still gets its gradient
+    with torch.autocast("cpu", torch.bfloat16):
+        assert not fused_path(frozen_w, x.detach())
+        linear_act(frozen_w, x.detach(), "gelu").float().sum().backward()
+    assert frozen_w.bias.grad is not None and frozen_w.bias.grad.abs().sum() > 0
+    hooked = _bf16_linear()
+    hooked.register_forward_hook(lambda m, i, o: o * 0)
+    with torch.no_grad(), torch.autocast("cpu", torch.bfloat16):
+        assert not fused_path(hooked, x.detach())  # hooks run: the module path
+        assert linear_act(hooked, x.detach()).abs().sum() == 0
     fp32 = nn.Linear(64, 96)
     with torch.no_grad():
-        assert not fused_path(x, fp32.weight)
+        assert not fused_path(fp32, x)
         torch.testing.assert_close(linear_act(fp32, x, "silu"), F.silu(fp32(x)))
     with pytest.raises(ValueError, match="unknown activation 'tanh'"):
         linear_act(fp32, x, "tanh")
+    with torch.no_grad(), torch.autocast("cpu", torch.bfloat16):
+        with fused_linears(False):  # the switch the benchmark's A/B uses
+            assert not fused_path(lin, x.detach())
+        assert fused_path(lin, x.detach())
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])

@@ -19,7 +19,6 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.autograd.function import once_differentiable
 
 from .kernels import load_library, use_compiled
 
@@ -29,7 +28,7 @@ _SUFFIX = {torch.float32: "f32", torch.float64: "f64", torch.bfloat16: "bf16"}
 
 
 def _masked(x: Tensor, p: float, seed: int) -> Tensor:
-    """``x * mask(seed) / (1 - p)`` for any shape (one flat pass over a contiguous copy)."""
+    """``x * mask(seed) / (1 - p)`` for any shape (one flat pass over a contiguous copy; contiguous result)."""
     x = x.contiguous()
     out = torch.empty_like(x)
     threshold = min(round(p * 2**32), 2**32 - 1)
@@ -45,10 +44,10 @@ class _CompiledDropout(torch.autograd.Function):
         return _masked(x, p, seed)
 
     @staticmethod
-    @once_differentiable
     def backward(ctx, grad_out: Tensor):
-        # dropout is linear: the input gradient is the same mask and scale applied to grad_out
-        return _masked(grad_out, ctx.p, ctx.seed), None, None
+        # dropout is linear: the input gradient is the same mask and scale applied to grad_out (as this
+        # Function again, so double backward works like nn.Dropout's)
+        return _CompiledDropout.apply(grad_out, ctx.p, ctx.seed), None, None
 
 
 def dropout(x: Tensor, p: float, training: bool = True, backend: str = "auto") -> Tensor:

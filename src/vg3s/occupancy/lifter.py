@@ -102,6 +102,12 @@ def farthest_point_sampling(points: Tensor, counts: Tensor, k: int, backend: str
     b, n, _ = points.shape
     if bool((counts < 1).any()):
         raise ValueError(f"farthest_point_sampling needs >= 1 point per sample, got counts {counts.tolist()}")
+    if k < 0:
+        raise ValueError(f"farthest_point_sampling needs k >= 0 picks, got {k}")
+    if not bool(torch.isfinite(points).all()):
+        raise ValueError("farthest_point_sampling got NaN/inf point coordinates; drop non-finite points first")
+    if k == 0:
+        return torch.zeros(b, 0, dtype=torch.int64, device=points.device)
     if use_compiled(backend, points.device, "farthest_point_sampling"):
         pts = points.detach().float().contiguous()
         cnt = counts.to(torch.int64).clamp(max=n).contiguous()

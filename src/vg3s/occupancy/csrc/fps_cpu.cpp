@@ -137,21 +137,19 @@ void fps_one(const float* pts, int64_t n, int64_t k, int64_t* out, int parts) {
 
 extern "C" {
 
-// points [B, N, 3] float32, counts [B] (1 <= counts[b] <= N), out [B, k] int64. Samples go to separate
-// threads; with fewer samples than threads, the samples run one after another, each split over the threads
-// when it has enough points to pay for a barrier per pick.
+// points [B, N, 3] float32 (finite), counts [B] (1 <= counts[b] <= N), out [B, k] int64 with k >= 1.
+// Samples go to separate threads; with fewer samples than threads each sample's points are also split
+// over its share of the threads, when it has enough of them to pay for a barrier per pick.
 void vg3s_fps(int64_t B, int64_t N, int64_t k, const float* points, const int64_t* counts, int64_t* out,
               int nthreads) {
   constexpr int64_t kPointsPerThread = 16384;
-  if (B < nthreads) {
-    for (int64_t b = 0; b < B; ++b) {
-      const int parts = static_cast<int>(std::clamp<int64_t>(counts[b] / kPointsPerThread, 1, nthreads));
+  const int outer = static_cast<int>(std::clamp<int64_t>(B, 1, std::max(nthreads, 1)));
+  const int per_sample = std::max(1, nthreads / outer);
+  run_threads(outer, [=](int tid) {
+    for (int64_t b = tid; b < B; b += outer) {
+      const int parts = static_cast<int>(std::clamp<int64_t>(counts[b] / kPointsPerThread, 1, per_sample));
       fps_one(points + b * N * 3, counts[b], k, out + b * k, parts);
     }
-    return;
-  }
-  run_threads(nthreads, [=](int tid) {
-    for (int64_t b = tid; b < B; b += nthreads) fps_one(points + b * N * 3, counts[b], k, out + b * k, 1);
   });
 }
 

@@ -13,7 +13,8 @@ namespace vg3s {
 // Why the calling thread only waits, even for one worker: the same sparse-conv gather-multiply measured
 // 1.3-1.8x slower on the calling (Python main) thread than on a fresh thread, with one worker and with two,
 // in repeated runs (the caller's stack sits next to the workers' captured arguments and its placement
-// varies; we did not pin the cause down further). A thread start costs ~30 us against >= 1 ms of work here.
+// varies; we did not pin the cause down further). A thread start costs ~30 us, small next to a call's work at
+// the demo and paper sizes.
 template <typename F>
 void run_threads(int nthreads, const F& body) {
   std::vector<std::thread> pool;

@@ -16,16 +16,22 @@ plain ``linear`` module followed by the activation, so gradients and other devic
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["LinearKMaskedBias", "linear_act", "fused_path", "ACTIVATIONS"]
+__all__ = ["LinearKMaskedBias", "linear_act", "fused_path", "fused_linears", "ACTIVATIONS"]
 
 #: activation name -> (oneDNN post-op, its algorithm argument)
 _POST_OPS = {"none": ("none", ""), "gelu": ("gelu", "none"), "silu": ("swish", "")}
 ACTIVATIONS = tuple(_POST_OPS)
-_HAS_FUSED_OP = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+# the op in bf16 needs oneDNN's bf16 kernels (AVX-512 BW/VL/DQ or AVX-NE-CONVERT); AVX2-only CPUs lack them
+_HAS_FUSED_OP = (torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+                 and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+_ENABLED = [True]  # switched by fused_linears()
 
 
 class LinearKMaskedBias(nn.Linear):
@@ -46,17 +52,33 @@ class LinearKMaskedBias(nn.Linear):
         return F.linear(x, self.weight, self.effective_bias())
 
 
-def fused_path(x: Tensor, weight: Tensor) -> bool:
+@contextmanager
+def fused_linears(enabled: bool) -> Iterator[None]:
+    """Turn the fused path of :func:`linear_act` on or off inside the block (A/B timings, debugging numerics)."""
+    previous = _ENABLED[0]
+    _ENABLED[0] = bool(enabled)
+    try:
+        yield
+    finally:
+        _ENABLED[0] = previous
+
+
+def fused_path(linear: nn.Linear, x: Tensor) -> bool:
     """Whether :func:`linear_act` runs ``x`` through the fused oneDNN op: CPU, no autograd, bf16 weights.
 
-    The input must be bf16 already or be cast to it by an active CPU bf16 autocast (as ``F.linear``
-    would do), so the fused op never changes which inputs are accepted.
+    Only a plain ``nn.Linear`` or :class:`LinearKMaskedBias` without forward hooks qualifies (a
+    subclass may compute something else), and no parameter of it may need a gradient. The input
+    must be bf16 already or float32 under an active CPU bf16 autocast (what ``F.linear`` casts), so
+    the fused op never changes which inputs are accepted.
     """
-    if not _HAS_FUSED_OP or x.device.type != "cpu" or weight.dtype != torch.bfloat16:
+    w = linear.weight
+    if not (_HAS_FUSED_OP and _ENABLED[0]) or x.device.type != "cpu" or w.dtype != torch.bfloat16:
         return False
-    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad):
+    if type(linear) not in (nn.Linear, LinearKMaskedBias) or linear._forward_hooks or linear._forward_pre_hooks:
         return False
-    return x.dtype == torch.bfloat16 or (torch.is_autocast_enabled("cpu")
+    if torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in linear.parameters())):
+        return False
+    return x.dtype == torch.bfloat16 or (x.dtype == torch.float32 and torch.is_autocast_enabled("cpu")
                                          and torch.get_autocast_dtype("cpu") == torch.bfloat16)
 
 
@@ -64,7 +86,7 @@ def linear_act(linear: nn.Linear, x: Tensor, act: str = "none") -> Tensor:
     """``act(linear(x))`` for ``x [..., in]`` -> ``[..., out]``; ``act`` is one of :data:`ACTIVATIONS`."""
     if act not in _POST_OPS:
         raise ValueError(f"unknown activation {act!r}; choose one of {ACTIVATIONS}")
-    if fused_path(x, linear.weight):
+    if fused_path(linear, x):
         bias = linear.effective_bias() if isinstance(linear, LinearKMaskedBias) else linear.bias
         bias = None if bias is None else bias.to(torch.bfloat16)
         attr, algorithm = _POST_OPS[act]

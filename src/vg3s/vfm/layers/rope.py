@@ -41,7 +41,8 @@ def apply_rope(x: Tensor, rope: RopeTable) -> Tensor:
     if torch.is_grad_enabled() and x.requires_grad:
         return torch.stack((x1 * cos - x2 * sin, x2 * cos + x1 * sin), dim=-2).flatten(-3)
     # no graph (the frozen VFMs): both halves written straight into the output, four passes instead of
-    # four products, two sums and the stack's copy (~0.3 s of a VGGT-1B forward at the paper input)
+    # four products, two sums and the stack's copy (~0.3 s of a VGGT-1B forward at the paper input);
+    # addcmul rounds once where product-then-sum rounds twice, so in bf16 the paths differ by ~1 ulp
     out = torch.empty(x.shape, dtype=x.dtype, device=x.device)
     o1, o2 = out.unflatten(-1, chunks).unbind(-2)
     torch.mul(x1, cos, out=o1).addcmul_(x2, sin, value=-1.0)
