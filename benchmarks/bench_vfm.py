@@ -23,7 +23,8 @@ peak-RSS counter (``/proc/self/clear_refs``), runs one warm-up forward (oneDNN k
 included), "wall" the best wall time and "cpu" the matching process CPU time / threads. The machine is
 shared, so the load average is printed with the results: wall times grow with it, CPU times much less.
 
-Run ``python benchmarks/bench_vfm.py`` (paper inputs take ~10 minutes on 2 idle cores) or ``--only demo``.
+Run ``python benchmarks/bench_vfm.py`` (paper inputs take ~10 minutes on 2 idle cores) or ``--only demo``;
+``--ab-fused`` times the fused linears against the unfused build interleaved in one process.
 The issue's target: VGGT at the paper input <= 16 s and <= 6 GB in bf16 on 2 cores.
 """
 
@@ -99,6 +100,35 @@ def run_case(family: str, scale: str, mode: str, reps: int, threads: int) -> dic
             "cpu_s": cpus[best], "peak_gb": _peak_rss_gb(), "load": os.getloadavg()[0]}
 
 
+def ab_fused(family: str, scale: str, reps: int, threads: int) -> None:
+    """Fused vs unfused linears of the default build, interleaved in one process (the host's speed drifts
+    between processes by more than the difference)."""
+    from vg3s.vfm.layers.linear import fused_linears
+
+    torch.set_num_threads(threads)
+    target, official = FAMILIES[family]
+    module, fn = target.split(":")
+    import importlib
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        vfm = getattr(importlib.import_module(module), fn)(variant=official if scale == "paper" else "tiny")
+    h, w = vfm.preferred_image_size(NATIVE) if scale == "paper" else DEMO_SIZE
+    images = torch.rand(1, 1, 6, 3, h, w, generator=torch.Generator().manual_seed(0))
+    vfm(images)  # warm-up
+    times: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(reps):
+        for fused in (True, False):
+            with fused_linears(fused):
+                t0 = time.perf_counter()
+                vfm(images)
+                times[fused].append(time.perf_counter() - t0)
+    f, u = (sorted(times[k]) for k in (True, False))
+    print(f"{family} `{vfm.variant}` 1x6x{h}x{w}, {reps} interleaved pairs: fused "
+          f"{', '.join(f'{t:.2f}' for t in times[True])} s; unfused {', '.join(f'{t:.2f}' for t in times[False])} s; "
+          f"median ratio {u[len(u) // 2] / f[len(f) // 2]:.2f}x", flush=True)
+
+
 def spawn(family: str, scale: str, mode: str, reps: int, threads: int) -> dict:
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     cmd = [sys.executable, __file__, "--case", family, scale, mode, "--reps", str(reps), "--threads", str(threads)]
@@ -116,8 +146,15 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=0,
                     help="timed forwards per case (default: demo 10, paper 1; RESULTS.md uses 3)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--ab-fused", action="store_true",
+                    help="fused vs unfused linears, interleaved in one process per family (--only picks the scale)")
     ap.add_argument("--case", nargs=3, metavar=("FAMILY", "SCALE", "MODE"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.ab_fused:
+        for fam in args.families:
+            if fam != "resnet101":  # no transformer linears
+                ab_fused(fam, args.only or "paper", max(args.reps, 4), args.threads)
+        return
     if args.case:
         print(json.dumps(run_case(*args.case, reps=max(args.reps, 1), threads=args.threads)))
         return
