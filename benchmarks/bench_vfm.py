@@ -14,8 +14,7 @@ Modes, measured in the same run:
   SDPA attention, only the current frame's patch tokens kept per layer;
 * ``reference`` -- the official inference recipe on the same module: float32 weights under
   ``torch.autocast(bfloat16)`` (what VGGT's README and DVGT do), so every weight is re-cast on every
-  forward. ``--reference fp32`` measures plain float32 instead, ``--reference unfused`` the default
-  build with the fused bias + activation linears switched off (``vg3s.vfm.layers.linear.fused_linears``).
+  forward. ``--reference fp32`` measures plain float32 instead.
 
 Every case runs in its own subprocess on ``--threads`` threads. After building, the process resets its
 peak-RSS counter (``/proc/self/clear_refs``), runs one warm-up forward (oneDNN kernel set-up) and then
@@ -24,7 +23,8 @@ included), "wall" the best wall time and "cpu" the matching process CPU time / t
 shared, so the load average is printed with the results: wall times grow with it, CPU times much less.
 
 Run ``python benchmarks/bench_vfm.py`` (paper inputs take ~10 minutes on 2 idle cores) or ``--only demo``;
-``--ab-fused`` times the fused linears against the unfused build interleaved in one process.
+``--ab-fused`` times the default build with and without its fused bias + activation linears
+(``vg3s.vfm.layers.linear.fused_linears``), interleaved in one process.
 The issue's target: VGGT at the paper input <= 16 s and <= 6 GB in bf16 on 2 cores.
 """
 
@@ -52,8 +52,6 @@ FAMILIES = {  # name -> (builder path, official variant)
 NATIVE = (900, 1600)  # nuScenes camera images
 DEMO_SIZE = (112, 224)
 TARGET_S, TARGET_GB = 16.0, 6.0
-REFERENCES = {"reference": "fp32 weights + bf16 autocast", "fp32": "plain fp32",
-              "unfused": "the vg3s build without the fused linears"}
 
 
 def _peak_rss_gb() -> float:
@@ -64,40 +62,41 @@ def _peak_rss_gb() -> float:
     raise RuntimeError("no VmHWM in /proc/self/status")
 
 
-def run_case(family: str, scale: str, mode: str, reps: int, threads: int) -> dict:
-    """Build one VFM, time it and return the figures (runs inside the child process)."""
+def build_case(family: str, scale: str, mode: str, threads: int):
+    """The VFM of one case (``mode`` ``vg3s``: the default frozen build) and its input images."""
     import importlib
-
-    from vg3s.vfm.layers.linear import fused_linears
 
     torch.set_num_threads(threads)
     target, official = FAMILIES[family]
     module, fn = target.split(":")
     build = getattr(importlib.import_module(module), fn)
-    variant = official if scale == "paper" else "tiny"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         extra = {"frozen": True} if family == "resnet101" else {}
-        vfm = build(variant=variant, compute_dtype="bfloat16" if mode in ("vg3s", "unfused") else "float32",
-                    **extra)
+        vfm = build(variant=official if scale == "paper" else "tiny",
+                    compute_dtype="bfloat16" if mode == "vg3s" else "float32", **extra)
     if mode == "reference" and family != "resnet101":  # the ResNet has no cast-once path: compare with fp32
         vfm.compute_dtype = "bfloat16"  # float32 weights under bf16 autocast, the official recipe
     h, w = vfm.preferred_image_size(NATIVE) if scale == "paper" else DEMO_SIZE
-    images = torch.rand(1, 1, 6, 3, h, w, generator=torch.Generator().manual_seed(0))
+    return vfm, torch.rand(1, 1, 6, 3, h, w, generator=torch.Generator().manual_seed(0))
+
+
+def run_case(family: str, scale: str, mode: str, reps: int, threads: int) -> dict:
+    """Build one VFM, time it and return the figures (runs inside the child process)."""
+    vfm, images = build_case(family, scale, mode, threads)
     with open("/proc/self/clear_refs", "w") as f:  # reset the peak-RSS counter: measure the forwards only
         f.write("5")
+    vfm(images)  # warm-up
     walls, cpus = [], []
-    with fused_linears(mode != "unfused"):
-        vfm(images)  # warm-up
-        for _ in range(reps):
-            t0, c0 = time.perf_counter(), time.process_time()
-            tokens = vfm(images)
-            walls.append(time.perf_counter() - t0)
-            cpus.append((time.process_time() - c0) / threads)
+    for _ in range(reps):
+        t0, c0 = time.perf_counter(), time.process_time()
+        tokens = vfm(images)
+        walls.append(time.perf_counter() - t0)
+        cpus.append((time.process_time() - c0) / threads)
     best = min(range(reps), key=walls.__getitem__)
-    return {"family": family, "variant": variant, "scale": scale, "mode": mode, "size": [h, w],
-            "layers": len(tokens.layers), "dim": tokens.layers[0].shape[-1], "wall_s": walls[best],
-            "cpu_s": cpus[best], "peak_gb": _peak_rss_gb(), "load": os.getloadavg()[0]}
+    return {"family": family, "variant": vfm.variant, "scale": scale, "mode": mode,
+            "size": list(images.shape[-2:]), "layers": len(tokens.layers), "dim": tokens.layers[0].shape[-1],
+            "wall_s": walls[best], "cpu_s": cpus[best], "peak_gb": _peak_rss_gb(), "load": os.getloadavg()[0]}
 
 
 def ab_fused(family: str, scale: str, reps: int, threads: int) -> None:
@@ -105,16 +104,7 @@ def ab_fused(family: str, scale: str, reps: int, threads: int) -> None:
     between processes by more than the difference)."""
     from vg3s.vfm.layers.linear import fused_linears
 
-    torch.set_num_threads(threads)
-    target, official = FAMILIES[family]
-    module, fn = target.split(":")
-    import importlib
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        vfm = getattr(importlib.import_module(module), fn)(variant=official if scale == "paper" else "tiny")
-    h, w = vfm.preferred_image_size(NATIVE) if scale == "paper" else DEMO_SIZE
-    images = torch.rand(1, 1, 6, 3, h, w, generator=torch.Generator().manual_seed(0))
+    vfm, images = build_case(family, scale, "vg3s", threads)
     vfm(images)  # warm-up
     times: dict[bool, list[float]] = {True: [], False: []}
     for _ in range(reps):
@@ -124,6 +114,7 @@ def ab_fused(family: str, scale: str, reps: int, threads: int) -> None:
                 vfm(images)
                 times[fused].append(time.perf_counter() - t0)
     f, u = (sorted(times[k]) for k in (True, False))
+    h, w = images.shape[-2:]
     print(f"{family} `{vfm.variant}` 1x6x{h}x{w}, {reps} interleaved pairs: fused "
           f"{', '.join(f'{t:.2f}' for t in times[True])} s; unfused {', '.join(f'{t:.2f}' for t in times[False])} s; "
           f"median ratio {u[len(u) // 2] / f[len(f) // 2]:.2f}x", flush=True)
@@ -142,7 +133,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", choices=("demo", "paper"), help="run one input scale only")
     ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES))
-    ap.add_argument("--reference", choices=("autocast", "fp32", "unfused"), default="autocast")
+    ap.add_argument("--reference", choices=("autocast", "fp32"), default="autocast")
     ap.add_argument("--reps", type=int, default=0,
                     help="timed forwards per case (default: demo 10, paper 1; RESULTS.md uses 3)")
     ap.add_argument("--threads", type=int, default=2)
@@ -158,10 +149,10 @@ def main() -> None:
     if args.case:
         print(json.dumps(run_case(*args.case, reps=max(args.reps, 1), threads=args.threads)))
         return
-    ref_mode = {"autocast": "reference", "fp32": "fp32", "unfused": "unfused"}[args.reference]
+    ref_mode = "reference" if args.reference == "autocast" else "fp32"
     scales = [args.only] if args.only else ["demo", "paper"]
     print(f"torch {torch.__version__}, {args.threads} threads, reference = "
-          f"{REFERENCES[ref_mode]}")
+          f"{'fp32 weights + bf16 autocast' if ref_mode == 'reference' else 'plain fp32'}")
     print("| VFM | input | N x D_V | vg3s wall / cpu | vg3s peak | reference wall / cpu | reference peak "
           "| speed-up (wall / cpu) | load |")
     print("|---|---|---|---|---|---|---|---|---|")

@@ -1,7 +1,7 @@
 """The compiled CPU kernels of the occupancy head: built on first use, cached, loaded with ctypes.
 
-``csrc/*.cpp`` (splatting, deformable sampling, sparse convolution, farthest point sampling, dropout) are plain
-C++ with a C ABI: no torch headers, so a build takes a few seconds with the system compiler (``$CXX``,
+``csrc/*.cpp`` (splatting, deformable sampling, sparse convolution, farthest point sampling, dropout) are
+plain C++ with a C ABI: no torch headers, so a build takes a few seconds with the system compiler (``$CXX``,
 default ``c++``). The library goes to ``$VG3S_CACHE_DIR/kernels`` (default ``~/.cache/vg3s/kernels``),
 keyed by the sources, the flags, the compiler version and the CPU's feature flags (``-march=native``),
 so a shared cache never serves a foreign build; it is compiled to a private temp file and renamed, so
@@ -9,8 +9,8 @@ concurrent builders never see half a file.
 
 Each user (:mod:`~vg3s.occupancy.splatting`, :mod:`~vg3s.occupancy.deformable`,
 :mod:`~vg3s.occupancy.sparse_conv`, :mod:`~vg3s.occupancy.lifter`, :mod:`~vg3s.occupancy.dropout`) asks
-:func:`use_compiled` and falls
-back to its pure-PyTorch path when the library cannot be built (one warning per process).
+:func:`use_compiled` and falls back to its pure-PyTorch path when the library cannot be built (one
+warning per process).
 """
 
 from __future__ import annotations

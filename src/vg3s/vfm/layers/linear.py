@@ -7,8 +7,8 @@ matmul time outside the product itself: ``addmm`` first copies the broadcast bia
 weights, the layer runs instead as one oneDNN inner product with the bias and the activation
 as post-ops (``torch.ops.mkldnn._linear_pointwise``, the op PyTorch's own CPU compiler emits
 for ``linear + gelu``): the same bf16 weights, float32 accumulation, one rounding of the
-output to bf16 instead of two (after the bias, after GELU). Measured in ``benchmarks/``
-(``bench_vfm.py``): VGGT-1B at the paper input 13.2 s -> 11.5 s on 2 cores.
+output to bf16 instead of two (after the bias, after GELU). Measured by
+``benchmarks/bench_vfm.py --ab-fused`` (figures in ``benchmarks/RESULTS.md``, ``## VFMs``).
 
 Everywhere else (training, CUDA, float32 weights, a PyTorch build without oneDNN) it is the
 plain ``linear`` module followed by the activation, so gradients and other devices are untouched.
