@@ -17,7 +17,12 @@ sample) and is meant to finish in a few minutes on an H100. It prints one table 
    k = 5, D = 128); exact FPS 37,296 -> 19,200 points; the FFN dropout on ``[1, 25600, 512]``;
 4. the frozen VGGT-1B forward on 6 x 294 x 518 in bf16; one full training step (``Trainer.train_step``:
    VGGT-1B + HGFA + decoder + splatting + loss + backward + clipping + AdamW, ``train.precision=bfloat16``,
-   the ``bench_train.py --paper`` setup) with its peak memory; one inference step (VFM to voxels).
+   the ``bench_train.py --paper`` setup) with its peak memory and its host synchronisations (counted under
+   ``torch.cuda.set_sync_debug_mode("warn")``, with the lines they come from); one inference step (VFM to
+   voxels);
+5. the GaussianFormer-2 baseline's trainable ResNet-101, forward + backward on 6 x 864 x 1600 under bf16
+   autocast, with channels-last convolutions (``vfm.memory_format=channels_last``, the CUDA default) in the
+   "native" column and NCHW in the "torch" one.
 
 "Expected" is a lower bound from operation counts and the calibrated rates of the same run:
 ``max(FLOP / rate, bytes / bandwidth)``, with the FLOP of the VFM and of the steps counted by
@@ -68,15 +73,17 @@ class Sizes:
     fps_picks: int
     dropout_shape: tuple[int, ...]
     calib: tuple[int, int, int]  # bf16 GEMM size, fp32 GEMM size, copy MiB
+    resnet: tuple[str, int, int, int]  # the baseline's ResNet: variant, cameras, H, W
     repeats: int
     pipeline: list[str] = field(default_factory=list)
 
 
 PAPER_LEVELS = [(84, 148), (42, 74), (21, 37), (11, 19)]  # HGFA taus 4/2/1/0.5 on VGGT's 21 x 37 patch grid
 PAPER = Sizes(25_600, 0.9, (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0), 25_600, 6, 128, 4, PAPER_LEVELS,
-              (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0), 5, 3, 37_296, 19_200, (1, 25_600, 512), (8192, 4096, 1024), 5)
+              (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0), 5, 3, 37_296, 19_200, (1, 25_600, 512), (8192, 4096, 1024),
+              ("resnet101", 6, 864, 1600), 5)
 TINY = Sizes(12, 0.3, (-2.0, -2.0, -1.0, 2.0, 2.0, 1.0), 4, 2, 8, 2, [(4, 6), (2, 3)],
-             (-4.0, -4.0, -2.0, 4.0, 4.0, 2.0), 3, 1, 200, 8, (1, 16, 32), (128, 128, 4), 1)
+             (-4.0, -4.0, -2.0, 4.0, 4.0, 2.0), 3, 1, 200, 8, (1, 16, 32), (128, 128, 4), ("tiny", 2, 32, 64), 1)
 TINY.pipeline = [  # the engine tests' tiny configuration (tests/engine/conftest.py)
     "+vfm=vggt", "+adapter=hgfa", "data.synthetic.num_train=1", "data.synthetic.num_val=1",
     "data.synthetic.frames_per_scene=1", "data.synthetic.native_size=[56,112]", "data.image_size=[28,56]",
@@ -144,6 +151,8 @@ class Row:
     bytes: float = 0.0
     expected_ms: float | None = None
     note: str = ""
+    syncs: int | None = None  # host synchronisations in one call (CUDA only)
+    sync_sites: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -303,6 +312,63 @@ def flop_count(fn: Callable[[], object]) -> float:
     return float(counter.get_total_flops())
 
 
+def count_syncs(fn: Callable[[], object], cuda: bool) -> tuple[int | None, list[str]]:
+    """The host synchronisations of one call of ``fn`` and the ``file:line`` they come from, most frequent first
+    (``torch.cuda.set_sync_debug_mode("warn")``: one warning per synchronising CUDA call); ``None`` on the CPU."""
+    if not cuda:
+        return None, []
+    import warnings
+    from collections import Counter
+
+    import torch
+
+    torch.cuda.synchronize()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            fn()
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    hits = [w for w in caught if "synchroniz" in str(w.message)]
+    sites = Counter(f"{Path(w.filename).name}:{w.lineno}" for w in hits)
+    return len(hits), [f"{site} x{n}" for site, n in sites.most_common(10)]
+
+
+def resnet_row(clock: Clock, sizes: Sizes, rates: Rates) -> Row:
+    """The baseline's trainable ResNet, forward + backward under bf16 autocast: channels-last vs NCHW."""
+    import warnings
+
+    import torch
+
+    from vg3s.vfm.resnet import build_resnet
+
+    variant, cams, h, w = sizes.resnet
+    images = torch.rand(1, 1, cams, 3, h, w, device=clock.device)
+    timings = {}
+    for fmt in ("channels_last", "contiguous"):
+        torch.manual_seed(0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            model = build_resnet(variant, memory_format=fmt).to(clock.device)
+
+        def step(model=model) -> None:
+            with torch.autocast(clock.device.type, torch.bfloat16):
+                loss = sum(x.mean() for x in model(images).layers)
+            loss.backward()
+            model.zero_grad(set_to_none=True)
+
+        flops = flop_count(step)
+        timings[fmt] = clock.run(step)
+        del model
+    (ms, peak), (nchw_ms, nchw_peak) = timings["channels_last"], timings["contiguous"]
+    row = Row("ResNet forward + backward", ms, peak, nchw_ms, nchw_peak, flops=flops,
+              expected_ms=rates.expected_ms(flops, 0.0, fp32=False),
+              note=f"{variant}, 1x{cams}x{h}x{w}, bf16; native: channels-last, torch: NCHW")
+    print(f"  {row.name}: channels-last {ms:.1f} ms, NCHW {nchw_ms:.1f} ms", flush=True)
+    return row
+
+
 def model_rows(clock: Clock, sizes: Sizes, rates: Rates, workdir: Path, native) -> list[Row]:
     """The frozen VFM forward, one training step and one inference step of the whole pipeline."""
     import torch
@@ -353,9 +419,16 @@ def model_rows(clock: Clock, sizes: Sizes, rates: Rates, workdir: Path, native) 
             ms, peak = clock.run(fn)
             if name == "training step" and clock.cuda:  # the step's absolute peak, its inputs and weights included
                 peak = torch.cuda.max_memory_allocated(clock.device) / MIB
-            rows.append(Row(name, ms, peak, flops=flops, expected_ms=rates.expected_ms(flops, 0.0, fp32), note=note))
+            row = Row(name, ms, peak, flops=flops, expected_ms=rates.expected_ms(flops, 0.0, fp32), note=note)
+            if name == "training step":  # between two finiteness checks the step should not wait for the GPU
+                row.syncs, row.sync_sites = count_syncs(fn, clock.cuda)
+                if row.syncs is not None:
+                    row.note += f", {row.syncs} host syncs"
+                    print(f"  training step host synchronisations: {row.syncs} ({', '.join(row.sync_sites)})")
+            rows.append(row)
             print(f"  {name}: {ms:.1f} ms ({flops / 1e12:.3g} TFLOP in matmuls / convolutions / attention)",
                   flush=True)
+    rows.append(resnet_row(clock, sizes, rates))
     return rows
 
 

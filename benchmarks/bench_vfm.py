@@ -24,7 +24,10 @@ shared, so the load average is printed with the results: wall times grow with it
 
 Run ``python benchmarks/bench_vfm.py`` (paper inputs take ~10 minutes on 2 idle cores) or ``--only demo``;
 ``--ab-fused`` times the default build with and without its fused bias + activation linears
-(``vg3s.vfm.layers.linear.fused_linears``), interleaved in one process.
+(``vg3s.vfm.layers.linear.fused_linears``), interleaved in one process; ``--ab-channels-last`` times the
+trainable ResNet's forward + backward (the baseline's training pass: ``ResNetConfig`` defaults for
+``resnet101`` on one full-width camera, the demo preset for ``tiny`` on 6 cameras) with NCHW and with
+channels-last convolutions (``vfm.memory_format``), interleaved in one process.
 The issue's target: VGGT at the paper input <= 16 s and <= 6 GB in bf16 on 2 cores.
 """
 
@@ -122,6 +125,43 @@ def ab_fused(family: str, scale: str, reps: int, threads: int) -> None:
           f"median ratio {u[len(u) // 2] / f[len(f) // 2]:.2f}x", flush=True)
 
 
+def ab_channels_last(scale: str, reps: int, threads: int) -> None:
+    """NCHW vs channels-last forward + backward of the trainable ResNet, interleaved in one process."""
+    from vg3s.vfm.configs import ResNetConfig
+    from vg3s.vfm.resnet import build_resnet
+
+    torch.set_num_threads(threads)
+    paper = scale == "paper"
+    settings = {} if paper else ResNetConfig.presets["demo"]
+    variant, cams = ("resnet101", 1) if paper else (settings["variant"], 6)
+    h, w = (864, 1600) if paper else DEMO_SIZE
+    images = torch.rand(1, 1, cams, 3, h, w, generator=torch.Generator().manual_seed(0))
+    models = {}
+    for fmt in ("contiguous", "channels_last"):
+        torch.manual_seed(0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            models[fmt] = build_resnet(**({"variant": variant} | settings), memory_format=fmt)
+
+    def step(model) -> None:
+        sum(x.mean() for x in model(images).layers).backward()
+        model.zero_grad(set_to_none=True)
+
+    times: dict[str, list[float]] = {fmt: [] for fmt in models}
+    for model in models.values():
+        step(model)  # warm-up (oneDNN kernel set-up)
+    for _ in range(reps):
+        for fmt, model in models.items():
+            t0 = time.perf_counter()
+            step(model)
+            times[fmt].append(time.perf_counter() - t0)
+    c, cl = (sorted(times[k])[reps // 2] for k in models)
+    print(f"resnet `{variant}` 1x{cams}x{h}x{w} forward + backward, {reps} interleaved pairs: NCHW "
+          f"{', '.join(f'{t:.3f}' for t in times['contiguous'])} s; channels-last "
+          f"{', '.join(f'{t:.3f}' for t in times['channels_last'])} s; median NCHW / channels-last {c / cl:.2f}x",
+          flush=True)
+
+
 def spawn(family: str, scale: str, mode: str, reps: int, threads: int) -> dict:
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     cmd = [sys.executable, __file__, "--case", family, scale, mode, "--reps", str(reps), "--threads", str(threads)]
@@ -141,6 +181,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--ab-fused", action="store_true",
                     help="fused vs unfused linears, interleaved in one process per family (--only picks the scale)")
+    ap.add_argument("--ab-channels-last", action="store_true",
+                    help="the trainable ResNet's forward + backward, NCHW vs channels-last (--only picks the scale)")
     ap.add_argument("--case", nargs=3, metavar=("FAMILY", "SCALE", "MODE"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     print(host_line(), flush=True)
@@ -148,6 +190,10 @@ def main() -> None:
         for fam in args.families:
             if fam != "resnet101":  # no transformer linears
                 ab_fused(fam, args.only or "paper", max(args.reps, 4), args.threads)
+        return
+    if args.ab_channels_last:
+        for scale in [args.only] if args.only else ["demo", "paper"]:
+            ab_channels_last(scale, max(args.reps, 3), args.threads)
         return
     if args.case:
         print(json.dumps(run_case(*args.case, reps=max(args.reps, 1), threads=args.threads)))

@@ -133,6 +133,62 @@ def test_nan_loss_stops_with_the_last_good_checkpoint(tiny_cfg, tmp_path, monkey
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
 
 
+def test_a_nan_read_back_later_stops_with_the_weights_before_it(tiny_cfg, tmp_path, monkeypatch):
+    """``train.sync_every=4``: the NaN of step 2 is read back after step 4; no update was applied from step 2 on,
+    so the checkpoint holds exactly the weights, moments and schedule of a run stopped after 2 steps."""
+    common = ("train.max_steps=6", "eval.baselines=false", "train.eval_every=100", "train.sync_every=4")
+    run_task(tiny_cfg(*common, "train.stop_after=2", run="ref"))
+    ref = load_checkpoint(tmp_path / "ref")
+    _nan_at_step(monkeypatch, 3)
+    with pytest.raises(NonFiniteLossError, match=r"loss=nan at step 2 \(read back 2 step\(s\) later"):
+        run_task(tiny_cfg(*common))
+    got = load_checkpoint(tmp_path / "run")
+    assert got["progress"]["step"] == ref["progress"]["step"] == 2
+    position = [c["progress"]["epoch"] * 2 + c["progress"]["batch_in_epoch"] for c in (got, ref)]  # 2 batches/epoch
+    assert position == [2, 2]
+    assert got["model"].keys() == ref["model"].keys()
+    assert all(torch.equal(got["model"][k], ref["model"][k]) for k in ref["model"])
+    assert got["scheduler"]["last_epoch"] == 2
+    moments = [(st["step"], st["exp_avg"]) for st in got["optimizer"]["state"].values()]
+    ref_moments = [(st["step"], st["exp_avg"]) for st in ref["optimizer"]["state"].values()]
+    assert all(torch.equal(a, c) and torch.equal(b, d) for (a, b), (c, d) in zip(moments, ref_moments, strict=True))
+    assert got["optimizer"]["param_groups"][0]["lr"] == pytest.approx(ref["optimizer"]["param_groups"][0]["lr"])
+
+
+def test_a_training_step_reads_nothing_back_between_checked_steps(tiny_cfg, monkeypatch):
+    """No ``.item()`` / ``bool()`` / ``float()`` / ``tolist()`` of a tensor inside an unchecked training step (each
+    is a host synchronisation on CUDA), apart from dropout's seed, which lives on the host by design; a checked
+    step does read (its finiteness and label checks), which shows the probe sees such reads."""
+    import traceback
+    from collections import Counter
+
+    from vg3s.engine.distributed import DistInfo
+    from vg3s.engine.tasks import setup_pipeline
+
+    monkeypatch.delenv("VG3S_DEBUG", raising=False)
+    cfg = tiny_cfg("kernels.check_finite_every=2")
+    pipe = setup_pipeline(cfg, DistInfo(), torch.device("cpu"))
+    trainer = Trainer(cfg, pipe.model, pipe.train_ds, Path(cfg.run_dir), DistInfo(), torch.device("cpu"))
+    batch = next(iter(trainer.loader))
+    reads: Counter = Counter()
+    def counted(method):
+        def read(self, *a, **k):
+            reads[traceback.extract_stack(limit=2)[0].filename.split("src/")[-1]] += 1
+            return method(self, *a, **k)
+        return read
+
+    for name in ("item", "tolist", "numpy", "__bool__", "__float__", "__int__", "__index__"):
+        monkeypatch.setattr(torch.Tensor, name, counted(getattr(torch.Tensor, name)))
+    trainer.state.step = 1  # kernels.check_finite_every=2: step 1 is not checked
+    row = trainer.train_step(batch)
+    assert set(reads) == {"vg3s/ops/dropout.py"}
+    reads.clear()
+    trainer.state.step = 2
+    trainer.train_step(batch)
+    assert set(reads) - {"vg3s/ops/dropout.py"}
+    assert row.shape == (len(trainer.loss_keys) + 2,) and trainer.loss_keys[0] == "loss"
+
+
 def test_nan_loss_skip_policy_counts_skipped_steps(tiny_cfg, tmp_path, monkeypatch):
     """Also: the input checks run every kernels.check_finite_every steps, and the loss check of the NaN policy
     catches a NaN on an unchecked step."""
@@ -142,6 +198,7 @@ def test_nan_loss_skip_policy_counts_skipped_steps(tiny_cfg, tmp_path, monkeypat
                       "kernels.check_finite_every=2"))
     m = _metrics(tmp_path / "run")
     assert m["status"] == "ok" and m["skipped_steps"] == 1 and m["steps"] == 4
+    assert len(_curve(tmp_path / "run", "train/loss")) == 3  # the skipped step has no curve point
     assert checked == [True, False, True, False]
 
 

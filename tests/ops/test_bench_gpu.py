@@ -19,7 +19,7 @@ pytestmark = pytest.mark.slow
 
 SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_gpu.py"
 ROWS = {"splatting", "deformable sampling (one block)", "sparse conv (one block)", "FPS", "dropout float32",
-        "dropout bfloat16", "VGGT-1B forward (bf16)", "training step", "inference step"}
+        "dropout bfloat16", "VGGT-1B forward (bf16)", "training step", "inference step", "ResNet forward + backward"}
 
 
 def test_dry_run_writes_every_row(tmp_path: Path) -> None:

@@ -122,6 +122,35 @@ def test_resnet101_parameter_count_and_defaults() -> None:
     assert model.preferred_image_size((900, 1600)) == (864, 1600)  # GaussianFormer-2's crop
 
 
+def test_channels_last_gives_the_same_tokens_and_gradients() -> None:
+    """``memory_format=channels_last`` lays the conv weights out NHWC and keeps the stage outputs so; the tokens
+    and the weight gradients equal the NCHW model's (float rounding); ``auto`` is NCHW on the CPU and becomes
+    channels-last when the model follows a CUDA device."""
+    images = _images(s=3)
+    results = []
+    for fmt in ("contiguous", "channels_last"):
+        torch.manual_seed(0)
+        model = build_resnet("tiny", frozen_stages=-1, grad_checkpoint=False, norm_requires_grad=True,
+                             memory_format=fmt)
+        tokens = model(images)
+        sum((x * torch.linspace(0, 1, x.shape[-1])).sum() for x in tokens.layers).backward()
+        cl = model.conv1.weight.is_contiguous(memory_format=torch.channels_last)
+        results.append((tokens.layers, [p.grad for p in model.parameters()], cl, model.memory_format))
+    (t0, g0, cl0, f0), (t1, g1, cl1, f1) = results
+    assert (cl0, f0, cl1, f1) == (False, "contiguous", True, "channels_last")
+    assert all(torch.allclose(a, b, rtol=1e-4, atol=1e-5) for a, b in zip(t0, t1, strict=True))
+    assert all(torch.allclose(a, b, rtol=1e-3, atol=1e-4) for a, b in zip(g0, g1, strict=True))
+    auto = build_resnet("tiny")
+    assert auto.memory_format == "contiguous"
+    params = list(auto.parameters())
+    auto._follow_format(torch.device("cuda"))  # the layout follows the device type; the Parameters stay the same
+    assert auto.memory_format == "channels_last" and list(auto.parameters()) == params
+    assert all(m.weight.is_contiguous(memory_format=torch.channels_last)
+               for m in auto.modules() if isinstance(m, torch.nn.Conv2d) and m.kernel_size != (1, 1))
+    with pytest.raises(ContractError, match="vfm.memory_format must be one of auto, channels_last, contiguous"):
+        build_resnet("tiny", memory_format="nhwc")
+
+
 def test_image_size_not_multiple_of_16_is_rejected() -> None:
     model = build_resnet("tiny")
     with pytest.raises(ContractError, match="multiple of the patch size 16.*64x128"):

@@ -56,6 +56,10 @@ class TrainConfig(Node):
             custom ops trace through their fake implementations).
         nan_policy: ``stop`` (checkpoint the last good weights and fail) or ``skip`` (drop the update, count it).
         log_every: steps between curve points / log lines.
+        sync_every: the step's values (loss terms, gradient norm, the NaN verdict) come back to the host every
+            this many steps, one synchronisation for all of them: between, a GPU runs the queued steps without
+            the host waiting. ``nan_policy`` still acts on the first bad step (no update is applied from it on);
+            ``1`` reads every step.
         eval_every / ckpt_every: steps between evaluations / checkpoints; ``None`` = every epoch.
         ckpt_every_minutes: also checkpoint when this much time passed since the last one; ``None`` = off.
         keep_last: step checkpoints kept (``checkpoints/step_N.pt``; ``last.pt`` links the newest); ``None`` = all.
@@ -77,6 +81,7 @@ class TrainConfig(Node):
     compile: bool = False
     nan_policy: str = "stop"
     log_every: int = 50
+    sync_every: int = 10
     eval_every: int | None = None
     ckpt_every: int | None = None
     ckpt_every_minutes: float | None = None
@@ -92,7 +97,7 @@ class TrainConfig(Node):
 
     def problems(self) -> list[str]:
         p = []
-        for name in ("epochs", "batch_size", "log_every"):
+        for name in ("epochs", "batch_size", "log_every", "sync_every"):
             if getattr(self, name) < 1:
                 p.append(f"{name}: must be >= 1, got {getattr(self, name)}")
         for name in ("max_steps", "stop_after", "eval_every", "ckpt_every", "keep_last"):

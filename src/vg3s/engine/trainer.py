@@ -150,8 +150,8 @@ class _StopRequest:
         if self.signum is not None:
             raise KeyboardInterrupt
         self.signum = signum
-        log.warning("received %s: saving a checkpoint after this step, then stopping (again to abort)",
-                    signal.Signals(signum).name)
+        log.warning("received %s: saving a checkpoint after this step (in a process group: within train.sync_every "
+                    "steps), then stopping (again to abort)", signal.Signals(signum).name)
 
     def __exit__(self, *exc: Any) -> None:
         for s, h in self._previous.items():
@@ -189,6 +189,7 @@ class Trainer:
         minutes = t.ckpt_every_minutes
         self.ckpt_every_s = None if minutes is None else 60.0 * float(minutes)
         self.check_every = int(cfg.kernels.check_finite_every)
+        self.sync_every = int(t.sync_every)
         if t.compile:  # in place: the state dict keeps its keys, evaluation runs compiled too
             model.adapter.compile()
             model.decoder.compile()
@@ -206,6 +207,7 @@ class Trainer:
         if not self.params:
             raise ValueError("the model has no trainable parameters (adapter and decoder are empty?)")
         self.optimizer = adamw(groups, lr=float(t.lr), weight_decay=float(t.weight_decay))
+        self._fused = bool(self.optimizer.defaults.get("fused"))
         self.scheduler = build_scheduler(self.optimizer, total_steps=self.total_steps,
                                          warmup_steps=int(t.warmup_iters), warmup_start_lr=float(t.warmup_start_lr),
                                          min_lr_ratio=float(t.min_lr_ratio))
@@ -214,6 +216,11 @@ class Trainer:
         self.state = TrainState()
         self.step_times: list[float] = []
         self.data_wait_times: list[float] = []
+        #: ``(step, lr, row)`` of the steps queued since the last flush; ``row`` is :meth:`train_step`'s tensor
+        self._pending: list[tuple[int, float, Tensor]] = []
+        self._poisoned: Tensor | None = None  # the window's latest ``bad`` flag (nan_policy=stop carries it on)
+        self.loss_keys: tuple[str, ...] = ()
+        self.bar = tqdm(disable=True)
         self.last_good_ckpt: Path | None = None
         self._saved_step, self._saved_best_step = -1, None
         self._saved_at = time.monotonic()
@@ -371,8 +378,16 @@ class Trainer:
         votes = all_reduce_sum(torch.tensor([float(f) for f in flags]))
         return [bool(v > 0) for v in votes.tolist()]
 
-    def train_step(self, batch: MultiViewBatch) -> dict[str, float] | None:
-        """Forward, backward, clip, optimizer + scheduler step. Returns the loss terms, or ``None`` if skipped."""
+    def train_step(self, batch: MultiViewBatch) -> Tensor:
+        """Forward, backward, clip, optimizer + scheduler step, all queued on the device without waiting for it.
+
+        Returns the step's row ``[loss terms (self.loss_keys)..., grad_norm, bad]`` as a device tensor; it is
+        read back with the others of its window by :meth:`_flush`. ``bad`` (the loss or the gradient norm is
+        not finite on some rank) is decided on the device too: the fused AdamW kernel skips the update when
+        its ``found_inf`` is 1 (weights, moments and step count unchanged), as under ``torch.amp.GradScaler``.
+        With ``train.nan_policy=stop`` every later step of the window is marked bad as well, so the weights
+        stay those before the first bad step until the flush stops the run.
+        """
         net = self.ddp or self.model
         batch = batch.to(self.device, non_blocking=True)  # from pinned memory on CUDA: the copy overlaps
         # the finiteness checks of the inputs cost host synchronisations: every kernels.check_finite_every steps
@@ -380,39 +395,64 @@ class Trainer:
             with autocast_for(self.device, self.tcfg.precision):
                 out = net(batch.images, batch.lidar2img)
             terms = self.criterion(out, batch)
-        loss = terms["loss"]
+        self.loss_keys = self.loss_keys or tuple(terms)
         self.optimizer.zero_grad(set_to_none=True)
-        (bad,) = self._any_rank(not bool(torch.isfinite(loss.detach()).item()))
-        grad_norm = float("nan")
-        if not bad:
-            loss.backward()
-            clip = self.tcfg.grad_clip
-            gn = torch.nn.utils.clip_grad_norm_(self.params, float(clip) if clip else float("inf"))
-            grad_norm = float(gn)
-            bad = not math.isfinite(grad_norm)  # gradients are all-reduced: every rank sees the same norm
-        if bad:
-            return self._non_finite(float(loss.detach()), grad_norm)
-        self.optimizer.step()
-        self.scheduler.step()
-        vals = {k: float(v.detach()) for k, v in terms.items()}
-        vals["grad_norm"] = grad_norm
-        return vals
+        terms["loss"].backward()  # also when it is NaN: every rank of a process group must join the all-reduce
+        clip = self.tcfg.grad_clip
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, float(clip) if clip else float("inf"))
+        bad = (~(torch.isfinite(terms["loss"].detach()) & torch.isfinite(grad_norm))).float()
+        bad = all_reduce_sum(bad.reshape(1)).clamp(max=1).reshape(())  # every rank skips the same steps
+        if self.tcfg.nan_policy == "stop" and self._poisoned is not None:
+            bad = torch.maximum(bad, self._poisoned)
+        self._poisoned = bad
+        if self._fused:
+            self.optimizer.found_inf = bad
+            self.optimizer.step()
+        elif not bool(bad):  # an optimizer without the fused kernel (a device / dtype it lacks): decided on the host
+            self.optimizer.step()
+        self.scheduler.step()  # a skipped step still advances the schedule
+        return torch.stack([terms[k].detach().float() for k in self.loss_keys] + [grad_norm.float(), bad])
 
-    def _non_finite(self, loss: float, grad_norm: float) -> None:
-        self.optimizer.zero_grad(set_to_none=True)
+    def _flush(self) -> None:
+        """Read back the rows of the steps queued since the last flush (one host synchronisation), record and log
+        them, and apply ``train.nan_policy`` to a bad one."""
+        if not self._pending:
+            return
+        rows = torch.stack([row for _, _, row in self._pending]).tolist()
+        pending, self._pending, self._poisoned = self._pending, [], None
+        for (step, lr, _), (*values, grad_norm, bad) in zip(pending, rows, strict=True):
+            terms = dict(zip(self.loss_keys, values, strict=True))
+            if bad:
+                self._non_finite(step, terms["loss"], grad_norm)
+                continue
+            vals = terms | {"grad_norm": grad_norm}
+            for k, v in vals.items():
+                self.state.history.setdefault(k, []).append(v)
+            if self.writer is not None and ((step + 1) % max(1, int(self.tcfg.log_every)) == 0 or step == 0):
+                self.writer.add(step + 1, {f"train/{k}": v for k, v in vals.items()} | {"train/lr": lr})
+                log.info("step %d/%d loss %.4f lr %.3e", step + 1, self.total_steps, vals["loss"], lr)
+            self.bar.set_postfix(loss=f"{vals['loss']:.4f}", lr=f"{lr:.2e}", refresh=False)
+
+    def _non_finite(self, step: int, loss: float, grad_norm: float) -> None:
+        """Step ``step`` (0-based) had a NaN / inf loss or gradient norm; its update was not applied."""
         what = f"loss={loss}" if not math.isfinite(loss) else f"gradient norm={grad_norm}"
         if self.tcfg.nan_policy == "skip":
             self.state.skipped_steps += 1
-            self.scheduler.step()
             log.warning("step %d: non-finite %s, update skipped (%d skipped so far; train.nan_policy=skip)",
-                        self.state.step, what, self.state.skipped_steps)
-            return None
-        # the weights are still those before this step: keep them as the last good checkpoint
+                        step, what, self.state.skipped_steps)
+            return
+        # no update applied from this step on: rewind the counters and the schedule to the weights' step
+        later = self.state.step - step
+        self.state.step, self.state.batch_in_epoch = step, self.state.batch_in_epoch - later
+        self.scheduler.last_epoch = step - 1
+        self.scheduler.step()
+        seen = (f" (read back {later} step(s) later: the loss is read every train.sync_every steps, and no update "
+                "was applied after it)") if later > 1 else ""
         path = self.save()
         where = path or self.ckpt_path
         raise NonFiniteLossError(
-            f"non-finite {what} at step {self.state.step}; training stopped. The last good checkpoint is "
-            f"{where} (step {self.state.step}). Resume with resume={where} and a lower train.lr, "
+            f"non-finite {what} at step {step}{seen}; training stopped. The last good checkpoint is "
+            f"{where} (step {step}). Resume with resume={where} and a lower train.lr, "
             "train.precision=float32, or train.nan_policy=skip to skip such steps")
 
     # ------------------------------------------------------------------ loop
@@ -424,17 +464,17 @@ class Trainer:
         scratch), a run directory (the same search from there) or a checkpoint file.
         """
         self._start(resume)
-        bar = tqdm(total=self.total_steps, initial=self.state.step, disable=not self.dist.is_main,
-                   desc="train", unit="step", dynamic_ncols=True, mininterval=1.0)
+        self.bar = tqdm(total=self.total_steps, initial=self.state.step, disable=not self.dist.is_main,
+                        desc="train", unit="step", dynamic_ncols=True, mininterval=1.0)
         self.model.train()
         self._saved_at = time.monotonic()
         status = "ok"
         try:
             with _StopRequest() as stop:
                 while status == "ok" and self.state.step < self.total_steps:
-                    status = self._epoch(stop, bar)
+                    status = self._epoch(stop)
         finally:
-            bar.close()
+            self.bar.close()
         if self._saved_step != self.state.step:
             self.save()
         if status == "interrupted":
@@ -442,7 +482,7 @@ class Trainer:
                         self.state.step, self.run_dir)
         return status
 
-    def _epoch(self, stop: _StopRequest, bar) -> str:
+    def _epoch(self, stop: _StopRequest) -> str:
         """The rest of the current epoch (all of it unless resumed mid-epoch)."""
         t = self.tcfg
         self.loader.sampler.set_epoch(self.state.epoch, self.state.batch_in_epoch * int(t.batch_size))
@@ -455,7 +495,7 @@ class Trainer:
             if batch is None:
                 break
             self.data_wait_times.append(time.perf_counter() - t0)
-            self._step(batch, bar)
+            self._step(batch)
             if self._after_step(stop):
                 return "interrupted"
             if self.state.step >= self.total_steps:
@@ -468,42 +508,47 @@ class Trainer:
             self._save_best()
         return "ok"
 
-    def _step(self, batch: MultiViewBatch, bar) -> None:
-        """One training step plus its logging."""
-        t = self.tcfg
+    def _step(self, batch: MultiViewBatch) -> None:
+        """Queue one training step (its values are read back at the next flush)."""
         t0 = time.perf_counter()
-        vals = self.train_step(batch)
+        lr = self.optimizer.param_groups[0]["lr"]  # the rate this step uses
+        self._pending.append((self.state.step, lr, self.train_step(batch)))
         self.state.step += 1
         self.state.batch_in_epoch += 1
         self.step_times.append(time.perf_counter() - t0)
-        step, lr = self.state.step, self.optimizer.param_groups[0]["lr"]
-        if vals is not None:
-            bar.set_postfix(loss=f"{vals['loss']:.4f}", lr=f"{lr:.2e}", refresh=False)
-        bar.update(1)
-        if vals is not None:
-            for k, v in vals.items():
-                self.state.history.setdefault(k, []).append(v)
-            if self.writer is not None and (step % max(1, int(t.log_every)) == 0 or step == 1):
-                self.writer.add(step, {f"train/{k}": v for k, v in vals.items()} | {"train/lr": lr})
-                log.info("step %d/%d loss %.4f lr %.3e", step, self.total_steps, vals["loss"], lr)
+        self.bar.update(1)
 
     def _after_step(self, stop: _StopRequest) -> bool:
-        """Periodic evaluation and checkpoints after a step; returns whether to stop (agreed by all ranks).
+        """Flush, periodic evaluation and checkpoints after a step; returns whether to stop (agreed by all ranks).
 
-        The evaluation comes first so that the checkpoint of the same step carries the best metric so far
-        (a resumed run compares its evaluations with it).
+        The values come back to the host (a synchronisation: :meth:`_flush`) at the scheduled points only: the
+        first step, every ``train.sync_every`` steps, before an evaluation or a checkpoint, at the end of an
+        epoch and of training, and at ``train.stop_after``. A stop signal or an overdue timed checkpoint acts at
+        once in a single process; a process group agrees on them at the scheduled points (one all-reduce). The
+        evaluation comes before the checkpoint so that the checkpoint of the same step carries the best metric
+        so far (a resumed run compares its evaluations with it).
         """
         t, step = self.tcfg, self.state.step
         stop_after = t.get("stop_after")
+        eval_now = bool(t.eval_every) and step % int(t.eval_every) == 0
+        ckpt_now = bool(t.ckpt_every) and step % int(t.ckpt_every) == 0
+        scheduled = (eval_now or ckpt_now or len(self.step_times) == 1 or step % self.sync_every == 0
+                     or step >= self.total_steps or self.state.batch_in_epoch >= self.steps_per_epoch
+                     or (stop_after is not None and step >= stop_after))
+        asked = stop.signum is not None or (stop_after is not None and step >= stop_after)
         overdue = self.ckpt_every_s is not None and time.monotonic() - self._saved_at >= self.ckpt_every_s
-        stopping, overdue = self._any_rank(stop.signum is not None or (stop_after is not None and step >= stop_after),
-                                           overdue)
-        improved = bool(t.eval_every) and step % int(t.eval_every) == 0 and self._eval()
-        if overdue or (t.ckpt_every and step % int(t.ckpt_every) == 0):
+        if not scheduled and (self.dist.enabled or not (asked or overdue)):
+            return False
+        t0 = time.perf_counter()
+        self._flush()
+        self.step_times[-1] += time.perf_counter() - t0  # the wait for the queued steps is training time
+        asked, overdue = self._any_rank(asked, overdue)
+        improved = eval_now and self._eval()
+        if overdue or ckpt_now:
             self.save()
         if improved:
             self._save_best()
-        return stopping
+        return asked
 
     def _eval(self) -> bool:
         """Evaluate on the validation split; returns whether the SSC mIoU is a new best (noted in the state)."""

@@ -27,6 +27,7 @@ from torch import Tensor, nn
 from vg3s.data.labels import IGNORE_INDEX, LabelSpec
 from vg3s.interfaces import ContractError
 from vg3s.occupancy.lovasz import lovasz_softmax
+from vg3s.ops import checks
 
 __all__ = ["OccupancyLoss", "reference_class_weights"]
 
@@ -78,7 +79,8 @@ class OccupancyLoss(nn.Module):
                                 "build the decoder for the dataset's labels (decoder.num_classes: null)")
         flat = labels.reshape(-1)
         keep = (flat != self.ignore_label) & (flat != IGNORE_INDEX)
-        if flat.numel() and (int(flat.min()) < 0 or bool(((flat >= n_cls) & keep).any())):
+        # the range check reads the labels back (a host synchronisation): only when the checks are due
+        if checks.enabled() and flat.numel() and (int(flat.min()) < 0 or bool(((flat >= n_cls) & keep).any())):
             raise ContractError(f"OccupancyLoss: labels must lie in [0, {n_cls}) or be ignored ({self.ignore_label}, "
                                 f"{IGNORE_INDEX}), got [{int(flat.min())}, {int(flat.max())}]")
         p = probs.reshape(-1, n_cls)[keep]

@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from vg3s.interfaces import ContractError
+from vg3s.ops import checks
 
 __all__ = ["lovasz_softmax"]
 
@@ -42,7 +43,7 @@ def lovasz_softmax(probs: Tensor, labels: Tensor, ignore: int | None = None, cla
     if probs.numel() == 0:
         return zero
     n_cls = probs.shape[1]
-    if int(labels.min()) < 0 or int(labels.max()) >= n_cls:
+    if checks.enabled() and (int(labels.min()) < 0 or int(labels.max()) >= n_cls):  # a host read: when due
         raise ContractError(f"lovasz_softmax: labels must lie in [0, {n_cls}) apart from ignore={ignore}, got "
                             f"[{int(labels.min())}, {int(labels.max())}]")
     fg = F.one_hot(labels, n_cls).to(probs.dtype)

@@ -9,9 +9,10 @@ images, the pyramid, ``lidar2img`` and the Gaussians are checked at every step, 
 * inside one the trainer decides with :func:`due`: every ``kernels.check_finite_every`` training steps
   (default 100, the first step included; ``0`` = never), and at every step when the environment variable
   ``VG3S_DEBUG`` is set to anything but ``""`` / ``0``;
-* the trainer's own NaN policy (``train.nan_policy``: one check of the loss and the gradient norm per step)
-  is separate and unchanged, so a NaN that appears between two checked steps still stops or skips the step
-  -- the checks here only make the error name its origin (which input, which tensor) when they run.
+* the trainer's own NaN policy (``train.nan_policy``: the loss and the gradient norm of every step, decided
+  on the device and read back every ``train.sync_every`` steps) is separate, so a NaN that appears between
+  two checked steps still stops or skips the step -- the checks here only make the error name its origin
+  (which input, which tensor) when they run.
 
 The state is process-wide, like :mod:`vg3s.ops.dispatch`'s setting.
 """

@@ -111,6 +111,7 @@ class ResNetConfig(VFMConfigBase):
         norm_eval: BatchNorm layers stay in eval mode while training (reference: True).
         norm_requires_grad: BatchNorm affine parameters are trained (reference: False).
         grad_checkpoint: recompute each residual block in backward to save memory (reference ``with_cp``).
+        memory_format: ``auto`` (channels-last on CUDA, NCHW on the CPU), ``channels_last`` or ``contiguous``.
 
     The demo preset starts from a random initialisation, so it trains every stage and BatchNorm
     (frozen random features would be useless) and skips the recomputation.
@@ -124,6 +125,7 @@ class ResNetConfig(VFMConfigBase):
     norm_eval: bool = True
     norm_requires_grad: bool = False
     grad_checkpoint: bool = True
+    memory_format: str = "auto"
     presets: ClassVar[dict[str, dict[str, Any]]] = {
         "demo": {"variant": "tiny", "frozen_stages": -1, "norm_eval": False, "norm_requires_grad": True,
                  "grad_checkpoint": False}}

@@ -35,7 +35,7 @@ from vg3s.vfm.loading import CheckpointLayout, check_strict, read_state_dict, se
 from vg3s.weights import RANDOM
 
 __all__ = ["VARIANTS", "ResNetVariant", "BasicBlock", "Bottleneck", "ResNet", "build_resnet", "load_resnet_weights",
-           "LAYOUT"]
+           "LAYOUT", "MEMORY_FORMATS"]
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +43,8 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 #: norm layers that ``norm_eval`` / ``norm_requires_grad`` act on (SyncBN after a DDP conversion)
 _NORMS = (nn.BatchNorm2d, nn.SyncBatchNorm)
+#: ``vfm.memory_format`` values
+MEMORY_FORMATS = ("auto", "channels_last", "contiguous")
 
 
 class BasicBlock(nn.Module):
@@ -142,6 +144,11 @@ class ResNet(VFM):
             activations (the reference's ``with_cp``): less memory, about one extra forward of compute.
             With ``norm_eval=False`` the recomputation updates the BN running statistics a second time,
             as the reference does.
+        memory_format: the convolutions' layout, ``channels_last`` (NHWC), ``contiguous`` (NCHW) or ``auto``:
+            channels-last on CUDA (cuDNN's tensor-core convolutions are NHWC kernels; ``bench_gpu.py`` measures
+            both), NCHW on the CPU, where neither wins everywhere (benchmarks/RESULTS.md, "VFMs"). Resolved
+            for the CPU at construction and again when the model first runs on another device type; the
+            results are the same either way (up to float rounding).
     """
 
     # Every conv / pool ceil-divides, so any size works (spec() uses the same ceil grids); multiples of 16
@@ -152,8 +159,10 @@ class ResNet(VFM):
 
     def __init__(self, variant: str = "resnet101", frozen: bool = False, compute_dtype: str = "float32",
                  frozen_stages: int = 1, norm_eval: bool = True, norm_requires_grad: bool = False,
-                 grad_checkpoint: bool = True) -> None:
+                 grad_checkpoint: bool = True, memory_format: str = "auto") -> None:
         super().__init__(frozen=frozen, compute_dtype=compute_dtype)
+        if memory_format not in MEMORY_FORMATS:
+            raise ContractError(f"vfm.memory_format must be one of {', '.join(MEMORY_FORMATS)}, got {memory_format!r}")
         if variant not in VARIANTS:
             raise ContractError(f"vfm.variant={variant!r} is not a ResNet variant; choose one of {sorted(VARIANTS)}")
         if not -1 <= frozen_stages <= 4:
@@ -166,6 +175,9 @@ class ResNet(VFM):
         self.frozen_stages = frozen_stages
         self.norm_eval = norm_eval
         self.grad_checkpoint = grad_checkpoint
+        self.requested_format = memory_format
+        self._format_device: str | None = None
+        self.memory_format = "contiguous"  # resolved by _follow_format
 
         self.conv1 = nn.Conv2d(3, cfg.width, 7, 2, 3, bias=False)
         self.bn1 = nn.BatchNorm2d(cfg.width)
@@ -190,6 +202,7 @@ class ResNet(VFM):
                     m.requires_grad_(False)
         self.train()  # puts frozen stages / BN into eval mode
         self.freeze_()
+        self._follow_format(torch.device("cpu"))
 
     def _init_weights(self) -> None:
         # torchvision / mmseg initialisation: He (fan_out) convs, unit BN
@@ -199,6 +212,23 @@ class ResNet(VFM):
             elif isinstance(m, nn.BatchNorm2d):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
+
+    def _follow_format(self, device: torch.device) -> None:
+        """Resolve :attr:`memory_format` for ``device`` (once per device type) and lay the conv weights out in it.
+
+        ``p.data`` is replaced in place, so an optimizer built before keeps the same parameters.
+        """
+        if device.type == self._format_device:
+            return
+        self._format_device = device.type
+        fmt = self.requested_format
+        if fmt == "auto":
+            fmt = "channels_last" if device.type == "cuda" else "contiguous"
+        self.memory_format = fmt
+        layout = torch.channels_last if fmt == "channels_last" else torch.contiguous_format
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                m.weight.data = m.weight.data.contiguous(memory_format=layout)
 
     @property
     def stages(self) -> list[nn.Sequential]:
@@ -240,6 +270,9 @@ class ResNet(VFM):
         """``images [B, T, S, 3, H, W]`` -> stage outputs of frame ``T - 1`` as ``[B, S, h_j * w_j, C_j]``."""
         b, _, s = images.shape[:3]
         x = images[:, -1].flatten(0, 1)  # [B*S, 3, H, W]
+        self._follow_format(x.device)
+        if self.memory_format == "channels_last":  # the stage outputs stay NHWC: [N, h*w, C] tokens without a copy
+            x = x.contiguous(memory_format=torch.channels_last)
         x = (x - self.mean) / self.std
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         layers, grids = [], []
@@ -291,10 +324,12 @@ def load_resnet_weights(model: ResNet, path: str | Path) -> dict[str, int]:
 
 def build_resnet(variant: str = "resnet101", weights: str | None = None, frozen: bool = False,
                  compute_dtype: str = "float32", frozen_stages: int = 1, norm_eval: bool = True,
-                 norm_requires_grad: bool = False, grad_checkpoint: bool = True) -> ResNet:
+                 norm_requires_grad: bool = False, grad_checkpoint: bool = True,
+                 memory_format: str = "auto") -> ResNet:
     """Builder named by :class:`vg3s.vfm.configs.ResNetConfig`; see :class:`ResNet` for the arguments."""
     model = ResNet(variant, frozen=frozen, compute_dtype=compute_dtype, frozen_stages=frozen_stages,
-                   norm_eval=norm_eval, norm_requires_grad=norm_requires_grad, grad_checkpoint=grad_checkpoint)
+                   norm_eval=norm_eval, norm_requires_grad=norm_requires_grad, grad_checkpoint=grad_checkpoint,
+                   memory_format=memory_format)
     if weights is None:
         warn_random_init(LAYOUT.family, variant, LAYOUT.files)
     elif weights != RANDOM:
