@@ -200,9 +200,12 @@ def run_tests(dry_run: bool) -> dict:
     lines = [ln for ln in res.stdout.strip().splitlines() if ln.strip()]
     summary = lines[-1] if lines else res.stderr.strip()[-500:]
     print(f"tests: {' '.join(cmd[1:])}: {summary} ({time.perf_counter() - t:.0f} s)", flush=True)
+    skipped = [ln for ln in lines if ln.startswith("SKIPPED")]  # pytest -ra: each skip with its reason
+    for ln in skipped:
+        print(f"  {ln}", flush=True)
     if res.returncode != 0:
         print(res.stdout[-6000:], res.stderr[-3000:], sep="\n")
-    return {"command": " ".join(cmd[1:]), "returncode": res.returncode, "summary": summary}
+    return {"command": " ".join(cmd[1:]), "returncode": res.returncode, "summary": summary, "skipped": skipped}
 
 
 # --------------------------------------------------------------------------- the custom ops

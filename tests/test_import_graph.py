@@ -93,3 +93,13 @@ def test_there_is_no_import_cycle():
 
 def test_the_walk_finds_a_cycle_when_there_is_one():
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_the_adapters_and_the_kernel_layer_do_not_reach_into_the_decoder():
+    """The custom ops live in ``vg3s.ops`` for the adapters (TATR's dropout) and the decoder alike: neither the
+    adapters nor the kernel layer import ``vg3s.occupancy``."""
+    graph = import_graph()
+    leaks = {m: sorted(t for t in deps if t.startswith("vg3s.occupancy")) for m, deps in graph.items()
+             if m.startswith(("vg3s.adapters", "vg3s.ops"))}
+    assert "vg3s.adapters.tatr" in leaks and "vg3s.ops.dropout" in graph["vg3s.adapters.tatr"]
+    assert {m: d for m, d in leaks.items() if d} == {}

@@ -1,4 +1,5 @@
-"""``torchrun --nproc_per_node=2 -m vg3s ...``: DDP on gloo, one shared run directory, reduced metrics, restarts."""
+"""``torchrun --nproc_per_node=2 -m vg3s ...`` and two SLURM-style tasks: DDP on gloo, one shared run directory,
+reduced metrics, restarts, a stop signal to one rank."""
 
 from __future__ import annotations
 
@@ -99,3 +100,51 @@ def test_elastic_restart_resumes_every_rank_from_the_same_checkpoint(ddp_run, sy
     a, b = load_checkpoint(ddp_run / "checkpoints" / "last.pt"), load_checkpoint(run / "checkpoints" / "last.pt")
     for k in a["model"]:
         torch.testing.assert_close(b["model"][k], a["model"][k], rtol=1e-5, atol=1e-6, msg=lambda s, k=k: f"{k}: {s}")
+
+
+def test_launch_env_reads_torchrun_and_slurm_steps():
+    from vg3s.engine.distributed import first_host, launch_env
+
+    torchrun = {"RANK": "3", "WORLD_SIZE": "8", "LOCAL_RANK": "3", "MASTER_ADDR": "h", "MASTER_PORT": "1", "X": "y"}
+    assert launch_env(torchrun) == {k: v for k, v in torchrun.items() if k != "X"}
+    step = {"SLURM_STEP_ID": "0", "SLURM_STEP_NUM_TASKS": "16", "SLURM_PROCID": "9", "SLURM_LOCALID": "1",
+            "SLURM_STEP_NODELIST": "gpu[07-08]", "SLURM_JOB_ID": "123456", "SLURM_NTASKS": "16"}
+    assert launch_env(step) == {"RANK": "9", "WORLD_SIZE": "16", "LOCAL_RANK": "1", "MASTER_ADDR": "gpu07",
+                                "MASTER_PORT": str(20000 + 123456 % 20000)}
+    assert launch_env(step | {"MASTER_ADDR": "10.0.0.1", "MASTER_PORT": "29500"})["MASTER_ADDR"] == "10.0.0.1"
+    batch_script = {k: v for k, v in step.items() if k != "SLURM_STEP_ID"}  # sbatch's shell: one process
+    assert launch_env(batch_script) == {} == launch_env(step | {"SLURM_STEP_NUM_TASKS": "1"}) == launch_env({})
+    assert [first_host(s) for s in ("node[1-3]", "rack1-n[003,005-006],x9", "a1,b2", "solo")] == [
+        "node1", "rack1-n003", "a1", "solo"]
+
+
+@pytest.mark.slow
+def test_srun_tasks_form_a_group_and_stop_together_when_one_is_signalled(synthetic_cache, tmp_path):
+    """Two processes with the variables of a two-task ``srun`` step: they join one group; SIGUSR1 to rank 1 alone
+    (a scheduler's time-limit warning) stops both at the same read-back point, with a checkpoint."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    run = tmp_path / "outputs" / "runs" / "srun"
+    cmd = [sys.executable, "-m", "vg3s", *DDP, "train.max_steps=400", f"data.synthetic.cache_dir={synthetic_cache}",
+           "run_name=srun"]
+    step = {"SLURM_STEP_ID": "0", "SLURM_STEP_NUM_TASKS": "2", "SLURM_STEP_NODELIST": "localhost",
+            "SLURM_JOB_ID": "1", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
+    logs = [tmp_path / f"rank{r}.txt" for r in (0, 1)]
+    procs = []
+    for r, log in enumerate(logs):
+        with open(log, "w") as f:
+            procs.append(subprocess.Popen(cmd, cwd=tmp_path, stdout=f, stderr=subprocess.STDOUT,
+                                          env={**ENV, **step, "SLURM_PROCID": str(r), "SLURM_LOCALID": str(r)}))
+    deadline = time.monotonic() + 180
+    while not (run / "checkpoints" / "step_00000002.pt").exists():
+        assert all(p.poll() is None for p in procs) and time.monotonic() < deadline, logs[0].read_text()[-3000:]
+        time.sleep(0.02)
+    procs[1].send_signal(signal.SIGUSR1)
+    assert [p.wait(timeout=180) for p in procs] == [0, 0], logs[0].read_text()[-2000:] + logs[1].read_text()[-2000:]
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["status"] == "interrupted" and m["world_size"] == 2 and 2 <= m["steps"] < 400
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["progress"]["step"] == m["steps"]
+    assert "received SIGUSR1" in logs[1].read_text() and "received SIGUSR1" not in logs[0].read_text()

@@ -245,3 +245,22 @@ def test_the_data_wait_share_is_recorded_and_cuda_loaders_pin_memory(tiny_cfg, t
     ds = list(range(4))
     assert train_loader(ds, batch_size=1, seed=0, dist=DistInfo(), num_workers=0, pin_memory=True).pin_memory
     assert not eval_loader(ds, batch_size=1, dist=DistInfo(), num_workers=0).pin_memory
+
+
+@pytest.mark.parametrize("backend, impl", [("torch", "torch"), ("auto", "cpp")])
+def test_kernels_backend_reaches_every_op_of_a_run(tiny_cfg, monkeypatch, backend, impl):
+    """``kernels.backend`` set in the config decides the implementation of every custom op a training run and its
+    evaluation call (splatting, deformable sampling, sparse conv, FPS, TATR's and the decoder's dropout)."""
+    from vg3s.ops import deform, dropout, fps, spconv, splat
+
+    seen: set[tuple[str, str]] = set()
+    for mod in (deform, dropout, fps, spconv, splat):
+        def spy(op, *a, _resolve=mod.resolve, **k):
+            seen.add((op, _resolve(op, *a, **k)))
+            return _resolve(op, *a, **k)
+        monkeypatch.setattr(mod, "resolve", spy)
+    run_task(tiny_cfg(f"kernels.backend={backend}", "train.max_steps=1", "eval.baselines=false",
+                      "train.eval_every=100"))
+    assert {op for op, _ in seen} == {"splat", "deformable sampling", "submconv", "farthest_point_sampling",
+                                      "dropout"}
+    assert {i for _, i in seen} == {impl}

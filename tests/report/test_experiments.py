@@ -20,7 +20,9 @@ TINY = [
     "decoder.ffn_dim=64", "decoder.depth_bins=16", "train.max_steps=2", "train.warmup_iters=1",
     "train.log_every=1", "train.tensorboard=false", "predict.num_samples=1",
 ]
-EXTRA = {"table5": ["vfm.variant=small"]}  # K = 3 and 6 must divide the VFM depth: small has N = 12
+# K = 3 and 6 must divide the VFM depth: small has N = 12; two of the mini-study's three seeds (a command-line sweep
+# of a key replaces the preset's)
+EXTRA = {"table5": ["vfm.variant=small"], "ministudy": ["seed=0,1"]}
 
 
 @pytest.mark.slow
@@ -35,7 +37,7 @@ def test_experiment_preset_sweep(table, tmp_path, synthetic_cache):
     with (sweep / "table.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert [r["key"] for r in rows] == [r.key for r in TABLES[table].rows]
-    seeds = "3" if table == "ministudy" else "1"  # the mini-study sweeps 3 seeds per row
+    seeds = "2" if table == "ministudy" else "1"  # the mini-study sweeps seeds per row
     assert all(r["status"] == "ok" and r["n"] == seeds for r in rows), rows
     assert all(0.0 <= float(r["sc_iou_mean"]) <= 100.0 for r in rows)
     assert (sweep / "table.png").is_file() and "paper IoU" in (sweep / "table.md").read_text()

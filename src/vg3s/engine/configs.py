@@ -233,7 +233,8 @@ class KernelsConfig(Node):
             ``torch`` (the pure-PyTorch reference paths); :mod:`vg3s.ops.dispatch`.
         check_finite_every: training steps between the NaN/inf checks of the inputs, pyramids and Gaussians (each
             a host synchronisation on GPU; :mod:`vg3s.ops.checks`); ``0`` = never; ``VG3S_DEBUG=1`` checks every
-            step. ``train.nan_policy`` still checks the loss every step.
+            step. ``train.nan_policy`` still judges the loss of every step (on the device, read back every
+            ``train.sync_every`` steps).
     """
 
     backend: str = "auto"

@@ -1,20 +1,25 @@
-"""Process-group helpers: ``torchrun --nproc_per_node=N -m vg3s ...`` runs DDP.
+"""Process-group helpers: ``torchrun --nproc_per_node=N -m vg3s ...`` or ``srun python -m vg3s ...`` runs DDP.
 
-``torchrun`` sets ``RANK`` / ``WORLD_SIZE`` / ``LOCAL_RANK``; without them everything here is a
-no-op for a single process. Backend: NCCL when the job runs on CUDA, gloo on the CPU.
+``torchrun`` sets ``RANK`` / ``WORLD_SIZE`` / ``LOCAL_RANK``; a SLURM job step of several tasks (``srun``,
+``--ntasks-per-node=8``; also what submitit's tasks see) sets ``SLURM_PROCID`` / ``SLURM_STEP_NUM_TASKS`` /
+``SLURM_LOCALID``, which :func:`launch_env` translates (as PyTorch Lightning and submitit's helpers do).
+Without either, everything here is a no-op for a single process. Backend: NCCL when the job runs on CUDA,
+gloo on the CPU.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import re
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
 
 __all__ = ["DistInfo", "init_distributed", "shutdown_distributed", "broadcast_object", "all_reduce_sum",
-           "barrier", "resolve_device"]
+           "barrier", "resolve_device", "launch_env", "first_host"]
 
 log = logging.getLogger("vg3s")
 
@@ -35,11 +40,15 @@ class DistInfo:
 
 
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
-    """``auto`` -> ``cuda:<local_rank>`` when CUDA is available, else ``cpu``; other names as given."""
+    """``auto`` -> ``cuda:<local_rank>`` when CUDA is available, else ``cpu``; other names as given.
+
+    A process that sees one GPU only (a scheduler that binds one GPU per task, ``srun --gpus-per-task=1``)
+    takes ``cuda:0`` whatever its local rank.
+    """
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda":
-        name = f"cuda:{local_rank}"
+        name = f"cuda:{0 if torch.cuda.device_count() == 1 else local_rank}"
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise RuntimeError(f"device={name} but CUDA is not available; use device=cpu or device=auto")
     if name != "cpu" and not name.startswith("cuda"):
@@ -47,8 +56,42 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     return torch.device(name)
 
 
+def first_host(nodelist: str) -> str:
+    """The first host of a SLURM node list: ``"gpu[07-08,11],cpu3"`` -> ``"gpu07"``."""
+    m = re.match(r"([^,\[]+)(?:\[([^\]]+)\])?", nodelist.strip())
+    if m is None:
+        raise ValueError(f"cannot read the SLURM node list {nodelist!r}; set MASTER_ADDR to the first node's name")
+    prefix, ranges = m.groups()
+    return prefix + (re.split(r"[-,]", ranges)[0] if ranges else "")
+
+
+def launch_env(env: Mapping[str, str]) -> dict[str, str]:
+    """The ``torch.distributed`` variables (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER_ADDR``,
+    ``MASTER_PORT``) of this process, or ``{}`` for a single process.
+
+    ``torchrun``'s are taken as they are. A SLURM step of several tasks gives them as ``SLURM_PROCID``,
+    ``SLURM_STEP_NUM_TASKS`` and ``SLURM_LOCALID``; the rendezvous host is the step's first node (where
+    task 0 runs) unless ``MASTER_ADDR`` is set, the port ``MASTER_PORT`` or one derived from the job id
+    (two jobs on one node do not collide). A job's batch script itself (no step id) is a single process,
+    as is a one-task step.
+    """
+    if "WORLD_SIZE" in env:
+        keys = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
+        return {k: env[k] for k in keys if k in env}
+    tasks = int(env.get("SLURM_STEP_NUM_TASKS", "1") or 1)
+    if "SLURM_STEP_ID" not in env or "SLURM_PROCID" not in env or tasks <= 1:
+        return {}
+    nodes = env.get("SLURM_STEP_NODELIST") or env.get("SLURM_JOB_NODELIST", "")
+    addr = env.get("MASTER_ADDR") or first_host(nodes)
+    port = env.get("MASTER_PORT") or str(20000 + int(env.get("SLURM_JOB_ID", "0") or 0) % 20000)
+    return {"RANK": env["SLURM_PROCID"], "WORLD_SIZE": str(tasks), "LOCAL_RANK": env.get("SLURM_LOCALID", "0"),
+            "MASTER_ADDR": addr, "MASTER_PORT": port}
+
+
 def init_distributed(device_name: str) -> tuple[DistInfo, torch.device]:
-    """Join the process group when launched by ``torchrun``; returns the rank info and this rank's device."""
+    """Join the process group when launched by ``torchrun`` or as one of several SLURM tasks; returns the rank
+    info and this rank's device."""
+    os.environ.update(launch_env(os.environ))  # the env:// rendezvous of init_process_group reads them
     world = int(os.environ.get("WORLD_SIZE", "1"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     device = resolve_device(device_name, local_rank)

@@ -20,7 +20,7 @@ layouts, chosen by the launcher from the point count:
   updated only when the new centre can come closer to its box than the block's largest distance -- an
   exact test: the box bound is computed with the same correctly rounded operations on smaller or equal
   magnitudes, so it never exceeds a computed point distance -- and the blocks to update go four at a time
-  (one ``[4, 512]`` tile, independent loads). (A CPU replay of the paper's case -- 37 k points, 19,200
+  (one ``[4, 512]`` tile, independent loads). (An earlier CPU replay of the paper's case -- 37 k points, 19,200
   picks, blocks of 1024 -- updated 5-6 of the 37 blocks per pick on average.) Each block keeps its largest
   distance and the smallest *original* index holding it, so the pick is still the first index of the
   maximum.
