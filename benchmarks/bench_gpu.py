@@ -6,7 +6,8 @@ with CUDA and ``triton``; it builds everything itself (random VGGT-1B weights, o
 sample) and is meant to finish in a few minutes on an H100. It prints one table and writes a JSON file
 (``--out``, default ``bench_gpu.json``):
 
-1. ``pytest -m gpu tests``: the Triton kernel tests and the dispatch test on the GPU (never skipped there);
+1. ``pytest -m gpu tests``: the Triton kernel tests, the dispatch test and a tiny training run in float32 and in
+   bf16 autocast (``tests/engine/test_cuda.py``) on the GPU; each skipped test is printed with its reason;
 2. calibration in the same run: bf16 GEMM throughput (8192^3), fp32 CUDA-core throughput (a 4096^3 matmul
    without TF32) and copy bandwidth (1 GiB), the rates behind the "expected" column;
 3. each custom op at paper scale, forward + backward, through ``kernels.backend=native`` (the Triton
