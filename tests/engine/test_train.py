@@ -264,3 +264,17 @@ def test_kernels_backend_reaches_every_op_of_a_run(tiny_cfg, monkeypatch, backen
     assert {op for op, _ in seen} == {"splat", "deformable sampling", "submconv", "farthest_point_sampling",
                                       "dropout"}
     assert {i for _, i in seen} == {impl}
+
+
+def test_seconds_per_step_is_the_mean_of_the_windows():
+    """On a GPU the steps of a window return once queued and the read-back waits for all of them: the summary's
+    ``s_per_step`` is the mean (first step aside), which a median of such times would miss."""
+    from types import SimpleNamespace
+
+    from vg3s.engine.tasks import _train_summary
+
+    trainer = SimpleNamespace(step_times=[5.0, 0.1, 0.1, 0.1, 3.7], data_wait_times=[0.0] * 5, total_steps=5,
+                              state=SimpleNamespace(step=5, skipped_steps=0, history={}, best_ssc_miou=None,
+                                                    best_step=None),
+                              last_good_ckpt=None, ckpts=SimpleNamespace(best=Path("/nonexistent")))
+    assert _train_summary(trainer)["s_per_step"] == pytest.approx(1.0)

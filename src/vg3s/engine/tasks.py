@@ -169,7 +169,9 @@ def _train_summary(trainer) -> dict[str, Any]:
             "checkpoint": str(trainer.last_good_ckpt) if trainer.last_good_ckpt else None,
             "loss_first": statistics.fmean(losses[:k]) if losses else None,
             "loss_last": statistics.fmean(losses[-k:]) if losses else None,
-            "s_per_step": statistics.median(times) if times else None,
+            # the mean, not the median: on a GPU a step returns once queued and the read-back every
+            # train.sync_every steps waits for the queue, so only the sum of a window is the time it took
+            "s_per_step": statistics.fmean(times) if times else None,
             "data_wait_s": wait,
             # the share of the training loop spent waiting for batches (loading, or workers that fall behind)
             "data_wait_share": wait / max(wait + sum(trainer.step_times), 1e-9)} | _best_summary(trainer)
