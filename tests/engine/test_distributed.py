@@ -110,12 +110,13 @@ def test_launch_env_reads_torchrun_and_slurm_steps():
     step = {"SLURM_STEP_ID": "0", "SLURM_STEP_NUM_TASKS": "16", "SLURM_PROCID": "9", "SLURM_LOCALID": "1",
             "SLURM_STEP_NODELIST": "gpu[07-08]", "SLURM_JOB_ID": "123456", "SLURM_NTASKS": "16"}
     assert launch_env(step) == {"RANK": "9", "WORLD_SIZE": "16", "LOCAL_RANK": "1", "MASTER_ADDR": "gpu07",
-                                "MASTER_PORT": str(20000 + 123456 % 20000)}
+                                "MASTER_PORT": str(15000 + (31 * 123456 + 0) % 17000)}
     assert launch_env(step | {"MASTER_ADDR": "10.0.0.1", "MASTER_PORT": "29500"})["MASTER_ADDR"] == "10.0.0.1"
     batch_script = {k: v for k, v in step.items() if k != "SLURM_STEP_ID"}  # sbatch's shell: one process
     assert launch_env(batch_script) == {} == launch_env(step | {"SLURM_STEP_NUM_TASKS": "1"}) == launch_env({})
-    assert [first_host(s) for s in ("node[1-3]", "rack1-n[003,005-006],x9", "a1,b2", "solo")] == [
-        "node1", "rack1-n003", "a1", "solo"]
+    assert launch_env(step | {"VG3S_SLURM_DDP": "0"}) == {}  # the tasks of a step as separate runs
+    assert [first_host(s) for s in ("node[1-3]", "rack1-n[003,005-006],x9", "a1,b2", "solo", "n[01-02]-ib")] == [
+        "node1", "rack1-n003", "a1", "solo", "n01-ib"]
 
 
 @pytest.mark.slow

@@ -13,7 +13,7 @@ import torch
 from vg3s.engine.app import run_task
 from vg3s.engine.checkpoint import load_checkpoint
 from vg3s.engine.trainer import Criterion, NonFiniteLossError, Trainer
-from vg3s.errors import ConfigError
+from vg3s.errors import ConfigError, ContractError
 from vg3s.ops import checks
 
 
@@ -153,12 +153,14 @@ def test_a_nan_read_back_later_stops_with_the_weights_before_it(tiny_cfg, tmp_pa
     ref_moments = [(st["step"], st["exp_avg"]) for st in ref["optimizer"]["state"].values()]
     assert all(torch.equal(a, c) and torch.equal(b, d) for (a, b), (c, d) in zip(moments, ref_moments, strict=True))
     assert got["optimizer"]["param_groups"][0]["lr"] == pytest.approx(ref["optimizer"]["param_groups"][0]["lr"])
+    assert torch.equal(got["rng"]["torch"], ref["rng"]["torch"]) and got["rng"]["python"] == ref["rng"]["python"]
 
 
 def test_a_training_step_reads_nothing_back_between_checked_steps(tiny_cfg, monkeypatch):
     """No ``.item()`` / ``bool()`` / ``float()`` / ``tolist()`` of a tensor inside an unchecked training step (each
-    is a host synchronisation on CUDA), apart from dropout's seed, which lives on the host by design; a checked
-    step does read (its finiteness and label checks), which shows the probe sees such reads."""
+    is a host synchronisation on CUDA), apart from two reads of host tensors by design: dropout's seed and the
+    label check of the batch before it is copied to the device. A checked step does read (its finiteness and
+    label checks), which shows the probe sees such reads."""
     import traceback
     from collections import Counter
 
@@ -173,7 +175,8 @@ def test_a_training_step_reads_nothing_back_between_checked_steps(tiny_cfg, monk
     reads: Counter = Counter()
     def counted(method):
         def read(self, *a, **k):
-            reads[traceback.extract_stack(limit=2)[0].filename.split("src/")[-1]] += 1
+            caller = traceback.extract_stack(limit=2)[0]
+            reads[(caller.filename.split("src/")[-1], caller.name)] += 1
             return method(self, *a, **k)
         return read
 
@@ -181,12 +184,18 @@ def test_a_training_step_reads_nothing_back_between_checked_steps(tiny_cfg, monk
         monkeypatch.setattr(torch.Tensor, name, counted(getattr(torch.Tensor, name)))
     trainer.state.step = 1  # kernels.check_finite_every=2: step 1 is not checked
     row = trainer.train_step(batch)
-    assert set(reads) == {"vg3s/ops/dropout.py"}
+    host = {("vg3s/ops/dropout.py", "_dropout_op"), ("vg3s/occupancy/loss.py", "check_labels")}
+    assert set(reads) == host
     reads.clear()
     trainer.state.step = 2
     trainer.train_step(batch)
-    assert set(reads) - {"vg3s/ops/dropout.py"}
+    assert {f for f, _ in set(reads) - host} >= {"vg3s/ops/checks.py"}
     assert row.shape == (len(trainer.loss_keys) + 2,) and trainer.loss_keys[0] == "loss"
+    # the host-side label check still catches a bad label on an unchecked step (a device-side assert on CUDA)
+    batch.occupancy[0, 0, 0, 0] = 99
+    trainer.state.step = 1
+    with pytest.raises(ContractError, match=r"labels must lie in \[0, 18\) or be ignored"):
+        trainer.train_step(batch)
 
 
 def test_nan_loss_skip_policy_counts_skipped_steps(tiny_cfg, tmp_path, monkeypatch):
@@ -278,3 +287,21 @@ def test_seconds_per_step_is_the_mean_of_the_windows():
                                                     best_step=None),
                               last_good_ckpt=None, ckpts=SimpleNamespace(best=Path("/nonexistent")))
     assert _train_summary(trainer)["s_per_step"] == pytest.approx(1.0)
+
+
+def test_a_failing_run_still_records_the_steps_it_queued(tiny_cfg, tmp_path, monkeypatch):
+    """An error in step 4 (not a NaN): the curves still hold step 3, queued since the read-back at the end of the
+    first epoch (step 2; two samples per epoch), beside steps 1 and 2."""
+    forward = Criterion.forward
+    calls = []
+
+    def failing(self, out, batch):
+        calls.append(1)
+        if len(calls) == 4:
+            raise RuntimeError("boom")
+        return forward(self, out, batch)
+
+    monkeypatch.setattr(Criterion, "forward", failing)
+    with pytest.raises(RuntimeError, match="boom"):
+        run_task(tiny_cfg("train.max_steps=6", "eval.baselines=false", "train.eval_every=100"))
+    assert len(_curve(tmp_path / "run", "train/loss")) == 3

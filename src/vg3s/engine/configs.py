@@ -58,8 +58,8 @@ class TrainConfig(Node):
         log_every: steps between curve points / log lines.
         sync_every: the step's values (loss terms, gradient norm, the NaN verdict) come back to the host every
             this many steps, one synchronisation for all of them: between, a GPU runs the queued steps without
-            the host waiting. ``nan_policy`` still acts on the first bad step (no update is applied from it on);
-            ``1`` reads every step.
+            the host waiting. A bad step's update is still never applied (decided on the device); with
+            ``nan_policy=stop`` no later one is either, and the run stops at the read-back. ``1`` reads every step.
         eval_every / ckpt_every: steps between evaluations / checkpoints; ``None`` = every epoch.
         ckpt_every_minutes: also checkpoint when this much time passed since the last one; ``None`` = off.
         keep_last: step checkpoints kept (``checkpoints/step_N.pt``; ``last.pt`` links the newest); ``None`` = all.

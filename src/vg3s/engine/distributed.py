@@ -58,11 +58,11 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
 
 def first_host(nodelist: str) -> str:
     """The first host of a SLURM node list: ``"gpu[07-08,11],cpu3"`` -> ``"gpu07"``."""
-    m = re.match(r"([^,\[]+)(?:\[([^\]]+)\])?", nodelist.strip())
+    m = re.match(r"([^,\[]+)(?:\[([^\]]+)\]([^,]*))?", nodelist.strip())
     if m is None:
         raise ValueError(f"cannot read the SLURM node list {nodelist!r}; set MASTER_ADDR to the first node's name")
-    prefix, ranges = m.groups()
-    return prefix + (re.split(r"[-,]", ranges)[0] if ranges else "")
+    prefix, ranges, suffix = m.groups()
+    return prefix + (re.split(r"[-,]", ranges)[0] + suffix if ranges else "")
 
 
 def launch_env(env: Mapping[str, str]) -> dict[str, str]:
@@ -71,19 +71,21 @@ def launch_env(env: Mapping[str, str]) -> dict[str, str]:
 
     ``torchrun``'s are taken as they are. A SLURM step of several tasks gives them as ``SLURM_PROCID``,
     ``SLURM_STEP_NUM_TASKS`` and ``SLURM_LOCALID``; the rendezvous host is the step's first node (where
-    task 0 runs) unless ``MASTER_ADDR`` is set, the port ``MASTER_PORT`` or one derived from the job id
-    (two jobs on one node do not collide). A job's batch script itself (no step id) is a single process,
-    as is a one-task step.
+    task 0 runs with SLURM's block and cyclic layouts) unless ``MASTER_ADDR`` is set, the port ``MASTER_PORT``
+    or one derived from the job and step ids, in 15000-31999 (below Linux's ephemeral ports). A job's batch
+    script itself (no step id) is a single process, as is a one-task step; ``VG3S_SLURM_DDP=0`` keeps the
+    tasks of a step separate runs (``srun -n 8 ... seed=$SLURM_PROCID``: eight jobs, not one group).
     """
     if "WORLD_SIZE" in env:
         keys = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
         return {k: env[k] for k in keys if k in env}
     tasks = int(env.get("SLURM_STEP_NUM_TASKS", "1") or 1)
-    if "SLURM_STEP_ID" not in env or "SLURM_PROCID" not in env or tasks <= 1:
+    if "SLURM_STEP_ID" not in env or "SLURM_PROCID" not in env or tasks <= 1 or env.get("VG3S_SLURM_DDP") == "0":
         return {}
     nodes = env.get("SLURM_STEP_NODELIST") or env.get("SLURM_JOB_NODELIST", "")
     addr = env.get("MASTER_ADDR") or first_host(nodes)
-    port = env.get("MASTER_PORT") or str(20000 + int(env.get("SLURM_JOB_ID", "0") or 0) % 20000)
+    job, step = (int(env.get(k, "0") or 0) for k in ("SLURM_JOB_ID", "SLURM_STEP_ID"))
+    port = env.get("MASTER_PORT") or str(15000 + (31 * job + step) % 17000)
     return {"RANK": env["SLURM_PROCID"], "WORLD_SIZE": str(tasks), "LOCAL_RANK": env.get("SLURM_LOCALID", "0"),
             "MASTER_ADDR": addr, "MASTER_PORT": port}
 
@@ -97,6 +99,10 @@ def init_distributed(device_name: str) -> tuple[DistInfo, torch.device]:
     device = resolve_device(device_name, local_rank)
     if world <= 1:
         return DistInfo(), device
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))  # torchrun's processes on this node
+    if device.type == "cuda" and torch.cuda.device_count() < local_world:
+        raise RuntimeError(f"{local_world} processes on this node but {torch.cuda.device_count()} visible GPU(s): "
+                           "NCCL needs one GPU per process; lower torchrun's --nproc_per_node to the GPU count")
     if not dist.is_initialized():
         _warn_shared_rendezvous_store()
         backend = "nccl" if device.type == "cuda" else "gloo"

@@ -216,8 +216,9 @@ class Trainer:
         self.state = TrainState()
         self.step_times: list[float] = []
         self.data_wait_times: list[float] = []
-        #: ``(step, lr, row)`` of the steps queued since the last flush; ``row`` is :meth:`train_step`'s tensor
-        self._pending: list[tuple[int, float, Tensor]] = []
+        #: ``(step, lr, rng, row)`` of the steps queued since the last flush: ``row`` is :meth:`train_step`'s tensor,
+        #: ``rng`` the RNG state the step started from (``nan_policy=stop`` checkpoints it; else ``None``)
+        self._pending: list[tuple[int, float, dict[str, Any] | None, Tensor]] = []
         self._poisoned: Tensor | None = None  # the window's latest ``bad`` flag (nan_policy=stop carries it on)
         self.loss_keys: tuple[str, ...] = ()
         self.bar = tqdm(disable=True)
@@ -389,6 +390,8 @@ class Trainer:
         stay those before the first bad step until the flush stops the run.
         """
         net = self.ddp or self.model
+        if batch.occupancy.device.type == "cpu":  # on the host, before the copy: no device synchronisation
+            self.criterion.occ.check_labels(batch.occupancy)
         batch = batch.to(self.device, non_blocking=True)  # from pinned memory on CUDA: the copy overlaps
         # the finiteness checks of the inputs cost host synchronisations: every kernels.check_finite_every steps
         with finite_checks(due(self.state.step, self.check_every)):
@@ -413,17 +416,18 @@ class Trainer:
         self.scheduler.step()  # a skipped step still advances the schedule
         return torch.stack([terms[k].detach().float() for k in self.loss_keys] + [grad_norm.float(), bad])
 
-    def _flush(self) -> None:
+    def _flush(self, policy: bool = True) -> None:
         """Read back the rows of the steps queued since the last flush (one host synchronisation), record and log
-        them, and apply ``train.nan_policy`` to a bad one."""
+        them, and apply ``train.nan_policy`` to a bad one (``policy=False``: only drop it)."""
         if not self._pending:
             return
-        rows = torch.stack([row for _, _, row in self._pending]).tolist()
+        rows = torch.stack([row for *_, row in self._pending]).tolist()
         pending, self._pending, self._poisoned = self._pending, [], None
-        for (step, lr, _), (*values, grad_norm, bad) in zip(pending, rows, strict=True):
+        for (step, lr, rng, _), (*values, grad_norm, bad) in zip(pending, rows, strict=True):
             terms = dict(zip(self.loss_keys, values, strict=True))
             if bad:
-                self._non_finite(step, terms["loss"], grad_norm)
+                if policy:
+                    self._non_finite(step, terms["loss"], grad_norm, rng)
                 continue
             vals = terms | {"grad_norm": grad_norm}
             for k, v in vals.items():
@@ -433,8 +437,11 @@ class Trainer:
                 log.info("step %d/%d loss %.4f lr %.3e", step + 1, self.total_steps, vals["loss"], lr)
             self.bar.set_postfix(loss=f"{vals['loss']:.4f}", lr=f"{lr:.2e}", refresh=False)
 
-    def _non_finite(self, step: int, loss: float, grad_norm: float) -> None:
-        """Step ``step`` (0-based) had a NaN / inf loss or gradient norm; its update was not applied."""
+    def _non_finite(self, step: int, loss: float, grad_norm: float, rng: dict[str, Any] | None) -> None:
+        """Step ``step`` (0-based) had a NaN / inf loss or gradient norm; its update was not applied.
+
+        ``nan_policy=stop``: the counters, the schedule and the RNG go back to where the step started (``rng``), so
+        the checkpoint is the one a run stopped just before it would have written."""
         what = f"loss={loss}" if not math.isfinite(loss) else f"gradient norm={grad_norm}"
         if self.tcfg.nan_policy == "skip":
             self.state.skipped_steps += 1
@@ -446,6 +453,8 @@ class Trainer:
         self.state.step, self.state.batch_in_epoch = step, self.state.batch_in_epoch - later
         self.scheduler.last_epoch = step - 1
         self.scheduler.step()
+        if rng is not None:
+            set_rng_state(rng)
         seen = (f" (read back {later} step(s) later: the loss is read every train.sync_every steps, and no update "
                 "was applied after it)") if later > 1 else ""
         path = self.save()
@@ -473,6 +482,12 @@ class Trainer:
             with _StopRequest() as stop:
                 while status == "ok" and self.state.step < self.total_steps:
                     status = self._epoch(stop)
+        except BaseException:
+            # a failed single process still records the steps it queued (curves, log); a group may be broken
+            if not self.dist.enabled:
+                with contextlib.suppress(Exception):
+                    self._flush(policy=False)
+            raise
         finally:
             self.bar.close()
         if self._saved_step != self.state.step:
@@ -512,7 +527,8 @@ class Trainer:
         """Queue one training step (its values are read back at the next flush)."""
         t0 = time.perf_counter()
         lr = self.optimizer.param_groups[0]["lr"]  # the rate this step uses
-        self._pending.append((self.state.step, lr, self.train_step(batch)))
+        rng = rng_state() if self.tcfg.nan_policy == "stop" else None  # host-side copies: no synchronisation
+        self._pending.append((self.state.step, lr, rng, self.train_step(batch)))
         self.state.step += 1
         self.state.batch_in_epoch += 1
         self.step_times.append(time.perf_counter() - t0)

@@ -63,6 +63,18 @@ class OccupancyLoss(nn.Module):
         self.empty_label = labels.empty_label
         self.register_buffer("class_weights", reference_class_weights(weights), persistent=False)
 
+    def check_labels(self, labels: Tensor) -> None:
+        """Raise a :class:`ContractError` unless every label lies in ``[0, K)`` or is ignored (``ignore_label``,
+        255). On a CPU tensor (the trainer checks each batch before it moves to the device) this is free of
+        device synchronisation; an out-of-range label would otherwise be a device-side assert on CUDA."""
+        flat = labels.reshape(-1)
+        if not flat.numel():
+            return
+        keep = (flat != self.ignore_label) & (flat != IGNORE_INDEX)
+        if int(flat.min()) < 0 or bool(((flat >= self.num_labels) & keep).any()):
+            raise ContractError(f"OccupancyLoss: labels must lie in [0, {self.num_labels}) or be ignored "
+                                f"({self.ignore_label}, {IGNORE_INDEX}), got [{int(flat.min())}, {int(flat.max())}]")
+
     def forward(self, probs: Tensor, labels: Tensor) -> dict[str, Tensor]:
         """``probs [B, X, Y, Z, K]`` probabilities (``K`` = the spec's labels), ``labels [B, X, Y, Z]`` int in
         ``[0, K)`` or ignored (``ignore_label``, 255).
@@ -79,10 +91,8 @@ class OccupancyLoss(nn.Module):
                                 "build the decoder for the dataset's labels (decoder.num_classes: null)")
         flat = labels.reshape(-1)
         keep = (flat != self.ignore_label) & (flat != IGNORE_INDEX)
-        # the range check reads the labels back (a host synchronisation): only when the checks are due
-        if checks.enabled() and flat.numel() and (int(flat.min()) < 0 or bool(((flat >= n_cls) & keep).any())):
-            raise ContractError(f"OccupancyLoss: labels must lie in [0, {n_cls}) or be ignored ({self.ignore_label}, "
-                                f"{IGNORE_INDEX}), got [{int(flat.min())}, {int(flat.max())}]")
+        if checks.enabled():  # the range check reads the labels back (a host synchronisation): when due
+            self.check_labels(labels)
         p = probs.reshape(-1, n_cls)[keep]
         y = labels.reshape(-1)[keep].long()
         if y.numel() == 0:  # nothing supervised: a zero that still backpropagates
