@@ -12,6 +12,10 @@ the interrupted epoch differ). Which checkpoint a run continues from (``resume=a
 and its lineage, or a file) is decided by :mod:`vg3s.engine.resume` on rank 0 and broadcast, so every
 rank of a restarted ``torchrun`` group loads the same one.
 
+No waiting in the step: a step's loss terms, gradient norm and NaN verdict stay on the device and are read
+back every ``train.sync_every`` steps (:meth:`Trainer._flush`); a NaN / inf step's update is skipped on the
+device by the fused AdamW kernel (``found_inf``), and ``train.nan_policy`` acts at the read-back.
+
 Checkpoint policy (``train.*``): every ``ckpt_every`` steps (or epoch), every ``ckpt_every_minutes``, on
 SIGINT / SIGTERM / SIGUSR1 / SIGUSR2 and at the end; the ``keep_last`` newest are kept, and ``best.pt``
 follows the validation SSC mIoU (:class:`vg3s.engine.checkpoint.CheckpointDir`).
