@@ -305,3 +305,23 @@ def test_a_failing_run_still_records_the_steps_it_queued(tiny_cfg, tmp_path, mon
     with pytest.raises(RuntimeError, match="boom"):
         run_task(tiny_cfg("train.max_steps=6", "eval.baselines=false", "train.eval_every=100"))
     assert len(_curve(tmp_path / "run", "train/loss")) == 3
+
+
+def test_a_signal_delivered_twice_is_one_stop_request_and_a_later_one_aborts(monkeypatch):
+    """Ctrl-C under torchrun reaches a worker twice (directly and forwarded): that is one request; the same signal
+    after the repeat window, or another signal, aborts."""
+    import time
+
+    from vg3s.engine.trainer import _StopRequest
+
+    monkeypatch.setattr(_StopRequest, "repeat_s", 0.2)
+    with _StopRequest() as stop:
+        signal.raise_signal(signal.SIGUSR1)
+        signal.raise_signal(signal.SIGUSR1)  # the forwarded copy
+        assert stop.signum == signal.SIGUSR1
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGUSR2)
+        time.sleep(0.3)
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGUSR1)
+    assert signal.getsignal(signal.SIGUSR1) is signal.SIG_DFL

@@ -136,12 +136,18 @@ def deliver_deferred_signals() -> None:
 class _StopRequest:
     """Stop-signal handler: the first signal asks the loop to checkpoint and stop; a second one aborts.
 
+    The same signal again within :attr:`repeat_s` seconds is the same request delivered twice, not a second
+    one: Ctrl-C reaches torchrun and its workers (and torchrun forwards it), and a SLURM signal reaches every
+    process of the step (and torchrun forwards SIGTERM), so a worker gets two at once.
     A Python handler that was installed before (not the default ones) is called later, once the run has
     saved its state (:func:`deliver_deferred_signals`).
     """
 
+    repeat_s = 2.0
+
     def __init__(self) -> None:
         self.signum: int | None = None
+        self._first_at = 0.0
         self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> _StopRequest:
@@ -152,8 +158,10 @@ class _StopRequest:
 
     def _handle(self, signum: int, frame: Any) -> None:
         if self.signum is not None:
+            if signum == self.signum and time.monotonic() - self._first_at < self.repeat_s:
+                return  # the same request, delivered twice
             raise KeyboardInterrupt
-        self.signum = signum
+        self.signum, self._first_at = signum, time.monotonic()
         log.warning("received %s: saving a checkpoint after this step (in a process group: within train.sync_every "
                     "steps), then stopping (again to abort)", signal.Signals(signum).name)
 
