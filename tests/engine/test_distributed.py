@@ -149,3 +149,28 @@ def test_srun_tasks_form_a_group_and_stop_together_when_one_is_signalled(synthet
     assert m["status"] == "interrupted" and m["world_size"] == 2 and 2 <= m["steps"] < 400
     assert load_checkpoint(run / "checkpoints" / "last.pt")["progress"]["step"] == m["steps"]
     assert "received SIGUSR1" in logs[1].read_text() and "received SIGUSR1" not in logs[0].read_text()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="finds the worker processes through /proc")
+def test_a_signal_to_torchrun_and_its_workers_checkpoints_once(synthetic_cache, tmp_path):
+    """SLURM signals every process of a step (``scancel --signal``, pre-emption's SIGTERM), so under ``srun torchrun``
+    each worker gets SIGTERM from SLURM and again from torchrun, which forwards it. That is one stop request: the
+    group checkpoints and records ``interrupted`` instead of aborting on the second copy."""
+    run = tmp_path / "outputs" / "runs" / "twice"
+    out = tmp_path / "torchrun.txt"
+    cmd = _torchrun("-m", "vg3s", *DDP, "train.max_steps=400", f"data.synthetic.cache_dir={synthetic_cache}",
+                    "run_name=twice")
+    with open(out, "w") as f:
+        proc = subprocess.Popen(cmd, cwd=tmp_path, env=ENV, stdout=f, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 180
+    while not (run / "checkpoints" / "step_00000002.pt").exists():
+        assert proc.poll() is None and time.monotonic() < deadline, out.read_text()[-3000:]
+        time.sleep(0.02)
+    for pid in (_worker(proc.pid, rank=0), _worker(proc.pid, rank=1), proc.pid):  # as SLURM's cgroup-wide kill
+        os.kill(pid, signal.SIGTERM)
+    proc.wait(timeout=180)
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["status"] == "interrupted" and 2 <= m["steps"] < 400, out.read_text()[-3000:]
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["progress"]["step"] == m["steps"]
+    assert "KeyboardInterrupt" not in out.read_text()

@@ -308,7 +308,7 @@ def test_a_failing_run_still_records_the_steps_it_queued(tiny_cfg, tmp_path, mon
 
 
 def test_a_signal_delivered_twice_is_one_stop_request_and_a_later_one_aborts(monkeypatch):
-    """Ctrl-C under torchrun reaches a worker twice (directly and forwarded): that is one request; the same signal
+    """A signal that reaches a worker twice (from SLURM and forwarded by torchrun) is one request; the same signal
     after the repeat window, or another signal, aborts."""
     import time
 

@@ -137,8 +137,8 @@ class _StopRequest:
     """Stop-signal handler: the first signal asks the loop to checkpoint and stop; a second one aborts.
 
     The same signal again within :attr:`repeat_s` seconds is the same request delivered twice, not a second
-    one: Ctrl-C reaches torchrun and its workers (and torchrun forwards it), and a SLURM signal reaches every
-    process of the step (and torchrun forwards SIGTERM), so a worker gets two at once.
+    one: SLURM signals every process of a job step, so under ``srun torchrun`` a worker gets SIGTERM from SLURM
+    and again from torchrun, which forwards it.
     A Python handler that was installed before (not the default ones) is called later, once the run has
     saved its state (:func:`deliver_deferred_signals`).
     """
