@@ -32,6 +32,14 @@ def _torchrun(*args: str) -> list[str]:
     return [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", *args]
 
 
+def _wait_for_first_checkpoint(run: Path, procs: list[subprocess.Popen], log: Path) -> None:
+    """Until ``run`` holds its step-2 checkpoint, while every process in ``procs`` still runs (3 minutes at most)."""
+    deadline = time.monotonic() + 180
+    while not (run / "checkpoints" / "step_00000002.pt").exists():
+        assert all(p.poll() is None for p in procs) and time.monotonic() < deadline, log.read_text()[-3000:]
+        time.sleep(0.02)
+
+
 @pytest.fixture(scope="module")
 def ddp_run(synthetic_cache, tmp_path_factory) -> Path:
     """An uninterrupted two-process run (timestamped Hydra directories); returns its run directory."""
@@ -84,10 +92,7 @@ def test_elastic_restart_resumes_every_rank_from_the_same_checkpoint(ddp_run, sy
                     f"data.synthetic.cache_dir={synthetic_cache}", "run_name=elastic", "resume=auto")
     with open(out, "w") as f:
         proc = subprocess.Popen(cmd, cwd=tmp_path, env=ELASTIC_ENV, stdout=f, stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + 180
-    while not (run / "checkpoints" / "step_00000002.pt").exists():
-        assert proc.poll() is None and time.monotonic() < deadline, out.read_text()[-3000:]
-        time.sleep(0.02)
+    _wait_for_first_checkpoint(run, [proc], out)
     os.kill(_worker(proc.pid, rank=1), signal.SIGKILL)
     assert proc.wait(timeout=300) == 0, out.read_text()[-3000:]
     text = out.read_text()
@@ -139,10 +144,7 @@ def test_srun_tasks_form_a_group_and_stop_together_when_one_is_signalled(synthet
         with open(log, "w") as f:
             procs.append(subprocess.Popen(cmd, cwd=tmp_path, stdout=f, stderr=subprocess.STDOUT,
                                           env={**ENV, **step, "SLURM_PROCID": str(r), "SLURM_LOCALID": str(r)}))
-    deadline = time.monotonic() + 180
-    while not (run / "checkpoints" / "step_00000002.pt").exists():
-        assert all(p.poll() is None for p in procs) and time.monotonic() < deadline, logs[0].read_text()[-3000:]
-        time.sleep(0.02)
+    _wait_for_first_checkpoint(run, procs, logs[0])
     procs[1].send_signal(signal.SIGUSR1)
     assert [p.wait(timeout=180) for p in procs] == [0, 0], logs[0].read_text()[-2000:] + logs[1].read_text()[-2000:]
     m = json.loads((run / "metrics.json").read_text())
@@ -163,10 +165,7 @@ def test_a_signal_to_torchrun_and_its_workers_checkpoints_once(synthetic_cache, 
                     "run_name=twice")
     with open(out, "w") as f:
         proc = subprocess.Popen(cmd, cwd=tmp_path, env=ENV, stdout=f, stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + 180
-    while not (run / "checkpoints" / "step_00000002.pt").exists():
-        assert proc.poll() is None and time.monotonic() < deadline, out.read_text()[-3000:]
-        time.sleep(0.02)
+    _wait_for_first_checkpoint(run, [proc], out)
     for pid in (_worker(proc.pid, rank=0), _worker(proc.pid, rank=1), proc.pid):  # as SLURM's cgroup-wide kill
         os.kill(pid, signal.SIGTERM)
     proc.wait(timeout=180)

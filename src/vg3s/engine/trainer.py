@@ -558,12 +558,13 @@ class Trainer:
         """
         t, step = self.tcfg, self.state.step
         stop_after = t.get("stop_after")
+        stop_after_now = stop_after is not None and step >= stop_after
         eval_now = bool(t.eval_every) and step % int(t.eval_every) == 0
         ckpt_now = bool(t.ckpt_every) and step % int(t.ckpt_every) == 0
-        scheduled = (eval_now or ckpt_now or len(self.step_times) == 1 or step % self.sync_every == 0
-                     or step >= self.total_steps or self.state.batch_in_epoch >= self.steps_per_epoch
-                     or (stop_after is not None and step >= stop_after))
-        asked = stop.signum is not None or (stop_after is not None and step >= stop_after)
+        scheduled = (eval_now or ckpt_now or stop_after_now or len(self.step_times) == 1
+                     or step % self.sync_every == 0 or step >= self.total_steps
+                     or self.state.batch_in_epoch >= self.steps_per_epoch)
+        asked = stop.signum is not None or stop_after_now
         overdue = self.ckpt_every_s is not None and time.monotonic() - self._saved_at >= self.ckpt_every_s
         if not scheduled and (self.dist.enabled or not (asked or overdue)):
             return False
