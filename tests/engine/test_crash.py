@@ -25,8 +25,10 @@ from vg3s.engine.checkpoint import PAUSE_ENV, CheckpointDir, load_checkpoint
 from .conftest import TINY
 
 STEPS, EVERY = 12, 2
+# train.sync_every=1: the kill points follow the per-step log lines, so they must be written after every step
+# (read back in bursts, a step's line comes just before the next checkpoint write and the kill lands inside it)
 TRAIN = [f"train.max_steps={STEPS}", f"train.ckpt_every={EVERY}", "train.keep_last=2", "train.eval_every=6",
-         "eval.baselines=false"]
+         "eval.baselines=false", "train.sync_every=1"]
 
 
 def _newest_step(run: Path) -> int:
