@@ -98,7 +98,8 @@ _ORDER = (*range(1, len(KITTI360_CLASS_NAMES)), KITTI360_EMPTY_LABEL)  # vg3s la
 #: the ``kitti360_sscbench`` plugin's labels in vg3s's convention (empty last): vg3s label ``i`` is SSCBench training
 #: label ``file_ids[i]`` (car .. other-object, then empty); 255 (invalid) is ignored. CE weights: MonoScene's
 #: SSCBench-KITTI-360 weights ``1 / log(frequency + 0.001)`` of :data:`CLASS_FREQUENCIES` (GaussianFormer-2
-#: trains KITTI-360 with MonoScene's recipe).
+#: trains KITTI-360 with MonoScene's recipe). A class absent from the ground truth scores 0, as SSCBench's
+#: ``SSCMetrics`` (``method/MonoScene/monoscene/loss/sscMetrics.py:102,108``).
 KITTI360_LABELS = LabelSpec(
     name="sscbench-kitti360",
     class_names=tuple(KITTI360_CLASS_NAMES[i] for i in _ORDER),
@@ -107,6 +108,7 @@ KITTI360_LABELS = LabelSpec(
     ce_weights=tuple(float(1.0 / np.log(CLASS_FREQUENCIES[i] + 0.001)) for i in _ORDER),
     camera_names=("image_00",),
     file_ids=_ORDER,
+    absent_iou="zero",
 )
 
 

@@ -24,10 +24,12 @@ import numpy as np
 
 from vg3s.errors import ContractError
 
-__all__ = ["LabelSpec", "IGNORE_INDEX"]
+__all__ = ["LabelSpec", "IGNORE_INDEX", "ABSENT_IOU"]
 
 #: the label of voxels that are left out (outside an evaluation mask, or a dataset's "invalid" marker)
 IGNORE_INDEX = 255
+#: ``LabelSpec.absent_iou`` -> the IoU of a class absent from the ground truth (NaN: left out of the mean)
+ABSENT_IOU = {"one": 1.0, "nan": float("nan"), "zero": 0.0}
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,10 @@ class LabelSpec:
         file_ids: the id each label has in the dataset's own files, if they differ (``predict`` writes those).
         extra_metrics: further metrics the dataset's benchmark reports (``("rayiou",)`` for Occ3D).
         short_names: column headers for tables (default: ``class_names``).
+        absent_iou: the IoU of a scored class that never occurs in the evaluated ground truth, as the dataset's
+            benchmark scores it (:data:`ABSENT_IOU`): ``"one"`` (GaussianFormer's ``MeanIoU``, the nuScenes /
+            SurroundOcc setting), ``"nan"`` (left out of the mean: Occ3D's ``Metric_mIoU``), ``"zero"``
+            (SSCBench's ``SSCMetrics``). Tables show such a class as "–" whatever the convention.
     """
 
     name: str
@@ -59,6 +65,7 @@ class LabelSpec:
     file_ids: tuple[int, ...] | None = None
     extra_metrics: tuple[str, ...] = ()
     short_names: tuple[str, ...] | None = None
+    absent_iou: str = "one"
 
     def __post_init__(self) -> None:
         problems = self.problems()
@@ -86,6 +93,8 @@ class LabelSpec:
             p.append(f"file_ids: needs one distinct file id per label ({n}), got {list(self.file_ids)}")
         if self.short_names is not None and len(self.short_names) != n:
             p.append(f"short_names: needs one per label ({n}), got {len(self.short_names)}")
+        if self.absent_iou not in ABSENT_IOU:
+            p.append(f"absent_iou must be one of {sorted(ABSENT_IOU)}, got {self.absent_iou!r}")
         return p
 
     # ------------------------------------------------------------------ derived

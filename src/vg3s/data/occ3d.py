@@ -72,7 +72,8 @@ LABEL_KEYS = ("semantics", "mask_lidar", "mask_camera")
 LABEL_FILE = "labels.npz"
 #: the ``occ3d_nuscenes`` plugin's labels: the 17 non-free classes count for mIoU (inside the camera mask), free is
 #: the empty label; no class is ignored. Colours: the nuScenes classes' (the paper's), ``others`` dark grey.
-#: Uniform CE weights, as BEVDet-occ / FlashOcc train Occ3D (``class_balance=False``).
+#: Uniform CE weights, as BEVDet-occ / FlashOcc train Occ3D (``class_balance=False``). A class absent from the
+#: ground truth is left out of mIoU (NaN), as Occ3D's ``Metric_mIoU`` (SparseOcc ``loaders/old_metrics.py:107,153``).
 OCC3D_LABELS = LabelSpec(
     name="occ3d-nuscenes",
     class_names=OCC3D_CLASS_NAMES,
@@ -80,6 +81,7 @@ OCC3D_LABELS = LabelSpec(
     short_names=("others", *SURROUNDOCC_LABELS.short_names[1:-1], "free"),
     camera_names=CAMERA_NAMES,
     extra_metrics=("rayiou",),
+    absent_iou="nan",
 )
 
 

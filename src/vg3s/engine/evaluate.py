@@ -41,14 +41,15 @@ def autocast_for(device: torch.device, precision: str):
 
 
 def metrics_summary(metrics: OccupancyMetrics, ray: RayIoU | None = None) -> dict[str, Any]:
-    """``{"sc_iou", "ssc_miou", "per_class_iou": {class: iou}}`` (plus ``"rayiou"``, ``"rayiou@<t>"`` with
-    ``ray``) as fractions in [0, 1].
+    """``{"sc_iou", "ssc_miou", "per_class_iou": {class: iou}, "absent_classes": [class]}`` (plus ``"rayiou"``,
+    ``"rayiou@<t>"`` with ``ray``) as fractions in [0, 1]; ``absent_classes`` are those the ground truth lacks.
 
     ``OccupancyMetrics.compute()`` gives percent (as the paper's tables); ``metrics.json`` stores fractions.
     """
     res = metrics.compute()
     out: dict[str, Any] = {"sc_iou": res["sc_iou"] / 100.0, "ssc_miou": res["ssc_miou"] / 100.0,
-                           "per_class_iou": {k: float(v) / 100.0 for k, v in res["per_class_iou"].items()}}
+                           "per_class_iou": {k: float(v) / 100.0 for k, v in res["per_class_iou"].items()},
+                           "absent_classes": list(res["absent_classes"])}
     if ray is not None:
         out.update({k: float(v) / 100.0 for k, v in ray.compute().items() if k.startswith("rayiou")})
     return out
@@ -153,11 +154,17 @@ def _pct(x: float | None) -> str:
     return "  -  " if x is None else f"{100.0 * x:5.2f}"
 
 
+def _class_cell(m: dict[str, Any], name: str) -> str:
+    """A per-class cell: "–" for a class the ground truth lacks (its IoU is the benchmark's convention, not a
+    measurement)."""
+    return "–" if name in m.get("absent_classes", ()) else _pct((m.get("per_class_iou") or {}).get(name))
+
+
 def format_table(rows: dict[str, dict[str, Any]], labels: LabelSpec) -> str:
     """Markdown table laid out like the paper's Table 1: method, SC IoU, SSC mIoU, (RayIoU when any row has it),
-    then the dataset's scored classes (percent)."""
+    then the dataset's scored classes (percent; "–" for a class absent from the ground truth)."""
     ray = any("rayiou" in m for m in rows.values())
     head = ["Method", "SC IoU", "SSC mIoU", *(["RayIoU"] if ray else []), *labels.column_names]
     body = [[name, _pct(m.get("sc_iou")), _pct(m.get("ssc_miou")), *([_pct(m.get("rayiou"))] if ray else []),
-             *(_pct((m.get("per_class_iou") or {}).get(c)) for c in labels.scored_names)] for name, m in rows.items()]
+             *(_class_cell(m, c) for c in labels.scored_names)] for name, m in rows.items()]
     return "\n".join(markdown_table(head, body, center=True))

@@ -8,8 +8,13 @@ the classes, the empty label and the ignored label of the dataset's :class:`~vg3
   are left out;
 * per scored class ``c`` (``LabelSpec.scored_labels``): ``seen = #(gt == c)``, ``correct = #(gt == c and
   pred == c)``, ``positive = #(pred == c)``, summed over every sample (and every process) before dividing:
-  ``IoU = correct / (seen + positive - correct)``; a class never seen in the ground truth scores 1, as in
-  the reference; ``mIoU`` is the mean over the scored classes;
+  ``IoU = correct / (seen + positive - correct)``; ``mIoU`` is the mean over the scored classes;
+* a class never seen in the ground truth (absent) scores as the dataset's benchmark scores it
+  (``LabelSpec.absent_iou``): 1 for nuScenes / SurroundOcc, as the reference ``MeanIoU``; NaN, left out of the
+  mean, for Occ3D (SparseOcc ``loaders/old_metrics.py:107,153``: ``result[hist.sum(1) == 0] = nan``, then
+  ``nanmean``); 0 for SSCBench (``method/MonoScene/monoscene/loss/sscMetrics.py:102,108``:
+  ``tps / (tps + fps + fns + 1e-5)``, whose ``1e-5`` is not reproduced: it moves an IoU by less than
+  ``1e-5 / union``). ``compute()`` names the absent classes, so tables can show them as "–";
 * geometry (SC IoU): the same with "occupied" = label != empty, so a predicted ignored label counts as occupied;
   it is NaN when nothing is occupied in either.
 
@@ -24,7 +29,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor
 
-from vg3s.data.labels import IGNORE_INDEX, LabelSpec
+from vg3s.data.labels import ABSENT_IOU, IGNORE_INDEX, LabelSpec
 from vg3s.interfaces import ContractError
 
 __all__ = ["OccupancyMetrics", "predict_labels"]
@@ -99,14 +104,19 @@ class OccupancyMetrics:
         self._counts = t.cpu()
 
     def compute(self) -> dict:
-        """``{"sc_iou": float, "ssc_miou": float, "per_class_iou": {name: float}}`` in percent."""
+        """``{"sc_iou": float, "ssc_miou": float, "per_class_iou": {name: float}, "absent_classes": [name]}``,
+        IoUs in percent; an absent class's IoU follows ``LabelSpec.absent_iou`` (NaN ones are left out of
+        ``ssc_miou``, which is NaN if every class is)."""
         seen, correct, positive = self._counts.double()
         union = seen + positive - correct
         g = len(self.labels.scored_labels)
-        ious = [1.0 if seen[i] == 0 else float(correct[i] / union[i]) for i in range(g)]
+        absent = ABSENT_IOU[self.labels.absent_iou]
+        ious = [absent if seen[i] == 0 else float(correct[i] / union[i]) for i in range(g)]
+        counted = [v for v in ious if not math.isnan(v)]
         sc = float(correct[g] / union[g]) if union[g] > 0 else math.nan
         return {
             "sc_iou": 100.0 * sc,
-            "ssc_miou": 100.0 * sum(ious) / len(ious),
+            "ssc_miou": 100.0 * sum(counted) / len(counted) if counted else math.nan,
             "per_class_iou": {name: 100.0 * v for name, v in zip(self.labels.scored_names, ious)},
+            "absent_classes": [name for i, name in enumerate(self.labels.scored_names) if seen[i] == 0],
         }

@@ -52,10 +52,13 @@ def _pct(x: float) -> float:
 
 
 def _per_class(metrics: dict, labels: LabelSpec) -> list[float] | None:
+    """Per-class IoUs (fractions) in ``labels``' order; NaN for a class the job's ground truth lacked (its value is
+    the benchmark's convention, shown as "–") or that ``metrics.json`` stores as null."""
     pc = metrics.get("per_class_iou")
     names = labels.scored_names
     if isinstance(pc, dict):
-        return [pc.get(c, math.nan) for c in names]
+        absent = set(metrics.get("absent_classes") or ())
+        return [math.nan if c in absent or pc.get(c) is None else pc[c] for c in names]
     if isinstance(pc, list) and len(pc) == len(names):
         return list(pc)
     return None
@@ -94,6 +97,7 @@ def build_rows(results: list[JobResult], table: PaperTable, labels: LabelSpec, p
 
 
 def _fmt(values: list[float]) -> str:
+    values = [v for v in values if not math.isnan(v)]  # NaN: no measurement (an absent class)
     if not values:
         return "–"
     mean = sum(values) / len(values)
