@@ -14,7 +14,11 @@ Info files are the BEVDet / FlashOcc pickles (mmdet3d's ``nuscenes_converter`` p
 ``{CAM_*: {data_path, cam_intrinsic [3, 3], sensor2ego_{translation,rotation},
 ego2global_{translation,rotation} (the ego pose at that camera's timestamp), sensor2lidar_{rotation,translation},
 timestamp, ...}}``. The Occ3D challenge's pickles name the label *file* ``occ_gt_path`` (relative to the
-root) instead; SparseOcc finds it as ``<occ root>/<scene_name>/<token>/labels.npz``. All three are accepted.
+root) instead. SparseOcc's pickles (``gen_sweep_info.py:58-63`` deletes the cameras' ``sensor2ego_*`` /
+``ego2global_*``) carry neither a label path nor ``scene_name``: SparseOcc projects with ``sensor2lidar_*``
+(``loaders/nuscenes_occ_dataset.py:93-103``) and finds each token's scene by globbing
+``<occ_gt_root>/*/*/*.npz`` (``nuscenes_occ_dataset.py:25-33``); vg3s does the same (``gts_dir``). All three are
+accepted.
 """
 
 from __future__ import annotations
@@ -46,14 +50,15 @@ from .export import (
     write_manifest,
 )
 from .files import atomic_path, load_pickle, save_image, save_pickle
-from .geometry import CAMERA_NAMES, lidar2img_from_info, matrix_to_quat, rigid
+from .geometry import CAMERA_NAMES, matrix_to_quat, rigid
 from .labels import LabelSpec
 from .nuscenes import BEVDET_INFO_NAMES, SURROUNDOCC_LABELS
 from .render import render_view
 
 __all__ = [
     "OCC3D_CLASS_NAMES", "OCC3D_FREE_LABEL", "OCC3D_PC_RANGE", "OCC3D_VOXEL_SIZE", "OCC3D_SHAPE", "LABEL_KEYS",
-    "BEVDET_INFO_NAMES", "OCC3D_LABELS", "Occ3DLabels", "Occ3DDataset", "Occ3DFrame", "load_occ3d_labels",
+    "BEVDET_INFO_NAMES", "SPARSEOCC_INFO_NAMES", "SPARSEOCC_GTS_DIR", "OCC3D_LABELS", "Occ3DLabels", "Occ3DDataset",
+    "Occ3DFrame", "load_occ3d_labels",
     "save_occ3d_labels", "load_bevdet_infos",
     "occ3d_frames", "occ3d_ray_origins", "write_occ3d_synthetic",
 ]
@@ -70,6 +75,11 @@ OCC3D_VOXEL_SIZE = 0.4
 OCC3D_SHAPE = (200, 200, 16)
 LABEL_KEYS = ("semantics", "mask_lidar", "mask_camera")
 LABEL_FILE = "labels.npz"
+#: SparseOcc's info files (``configs/r50_nuimg_704x256_8f.py`` ``ann_file``, written by ``gen_sweep_info.py:90-94``)
+SPARSEOCC_INFO_NAMES = {"train": "nuscenes_infos_train_sweep.pkl", "val": "nuscenes_infos_val_sweep.pkl"}
+#: SparseOcc's label directory under the data root: its evaluation picks the class names by this directory's name
+#: (``loaders/nuscenes_occ_dataset.py:139-145``)
+SPARSEOCC_GTS_DIR = "occ3d"
 #: the ``occ3d_nuscenes`` plugin's labels: the 17 non-free classes count for mIoU (inside the camera mask), free is
 #: the empty label; no class is ignored. Colours: the nuScenes classes' (the paper's), ``others`` dark grey.
 #: Uniform CE weights, as BEVDet-occ / FlashOcc train Occ3D (``class_balance=False``). A class absent from the
@@ -141,8 +151,10 @@ def save_occ3d_labels(path: str | os.PathLike, labels: Occ3DLabels) -> None:
 # --------------------------------------------------------------------------- info files
 _INFO_KEYS = ("token", "timestamp", "cams", "lidar2ego_translation", "lidar2ego_rotation", "ego2global_translation",
               "ego2global_rotation")
-_CAM_KEYS = ("data_path", "cam_intrinsic", "sensor2ego_translation", "sensor2ego_rotation", "ego2global_translation",
-             "ego2global_rotation")
+_CAM_KEYS = ("data_path", "cam_intrinsic")
+#: a camera's pose: BEVDet's (camera -> its own ego pose -> global) or SparseOcc's (camera -> the key frame's LiDAR)
+_BEVDET_CAM_POSE = ("sensor2ego_translation", "sensor2ego_rotation", "ego2global_translation", "ego2global_rotation")
+_SPARSEOCC_CAM_POSE = ("sensor2lidar_rotation", "sensor2lidar_translation")
 
 
 def load_bevdet_infos(path: str | os.PathLike) -> list[dict[str, Any]]:
@@ -161,8 +173,8 @@ class Occ3DFrame:
 
     Attributes:
         image_files: the six camera images in ``CAMERA_NAMES`` order.
-        intrinsics: ``[6, 3, 3]``; cam2ego: ``[6, 4, 4]`` camera-to-ego; cam_ego2global: ``[6, 4, 4]`` the ego
-            pose at each camera's timestamp.
+        intrinsics: ``[6, 3, 3]``; cam2global: ``[6, 4, 4]`` camera -> global (BEVDet: ``ego2global @ sensor2ego``
+            with the ego pose at the camera's timestamp; SparseOcc: ``ego2global @ lidar2ego @ sensor2lidar``).
         lidar2ego / ego2global: ``[4, 4]`` of the key frame (ego pose at the LiDAR timestamp: the label frame).
         ego2img: ``[6, 4, 4]`` label (ego) frame -> pixels, ``ego2img @ [x, y, z, 1] = [u d, v d, d, 1]``.
         lidar2img: ``[6, 4, 4]`` LiDAR frame -> pixels.
@@ -174,8 +186,7 @@ class Occ3DFrame:
     timestamp: int
     image_files: tuple[Path, ...]
     intrinsics: np.ndarray
-    cam2ego: np.ndarray
-    cam_ego2global: np.ndarray
+    cam2global: np.ndarray
     lidar2ego: np.ndarray
     ego2global: np.ndarray
     ego2img: np.ndarray
@@ -215,23 +226,70 @@ def _pose(info: Mapping, prefix: str, where: str) -> dict[str, list[float]]:
             "rotation": _vector(info, f"{prefix}_rotation", 4, where).tolist()}
 
 
-def _label_file(info: Mapping, root: Path, gts_dir: str | None, where: str) -> tuple[Path, str]:
+class _SceneIndex:
+    """token -> scene name from the label tree ``<root>/<gts_dir>/<scene>/<token>/labels.npz`` (globbed once, when
+    an info entry lacks ``scene_name``: SparseOcc's ``NuSceneOcc.__init__``, ``nuscenes_occ_dataset.py:25-33``)."""
+
+    def __init__(self, gts: Path) -> None:
+        self.gts = gts
+        self._scenes: dict[str, str] | None = None
+
+    def scene(self, token: str, where: str) -> str:
+        if self._scenes is None:
+            self._scenes = {p.parent.name: p.parent.parent.name for p in self.gts.glob(f"*/*/{LABEL_FILE}")}
+        if token not in self._scenes:
+            raise DataError(f"{where}: no 'scene_name', and no {self.gts}/<scene>/{token}/{LABEL_FILE} to find it by "
+                            f"({len(self._scenes)} label files found there); check data.gts_dir (SparseOcc keeps the "
+                            "labels in data/nuscenes/occ3d: data.gts_dir=occ3d)")
+        return self._scenes[token]
+
+
+def _label_file(info: Mapping, root: Path, scenes: _SceneIndex | None, where: str) -> tuple[Path, str]:
     """``(labels.npz, scene_name)`` of an info entry (BEVDet ``occ_path``, challenge ``occ_gt_path``, or
-    SparseOcc's ``<gts_dir>/<scene_name>/<token>``)."""
+    SparseOcc's ``<gts_dir>/<scene_name>/<token>``, the scene from the info or the label tree)."""
     token = str(info["token"])
     scene = info.get("scene_name")
-    if gts_dir is not None:
-        if scene is None:
-            raise DataError(f"{where}: no 'scene_name' to find its labels under {gts_dir}/<scene_name>/{token}/")
-        return root / gts_dir / str(scene) / token / LABEL_FILE, str(scene)
+    if scenes is not None:
+        scene = str(scene) if scene is not None else scenes.scene(token, where)
+        return scenes.gts / scene / token / LABEL_FILE, scene
     if "occ_path" in info:
         d = _reroot(str(info["occ_path"]), root, "gts")
         return d / LABEL_FILE, str(scene if scene is not None else d.parent.name)
     if "occ_gt_path" in info:
         f = _reroot(str(info["occ_gt_path"]), root, "gts")
         return f, str(scene if scene is not None else f.parent.parent.name)
-    raise DataError(f"{where} has neither 'occ_path' (BEVDet) nor 'occ_gt_path' (Occ3D challenge); rebuild the info "
-                    "file with its occupancy paths or set the label directory (gts_dir)")
+    raise DataError(f"{where} has neither 'occ_path' (BEVDet) nor 'occ_gt_path' (Occ3D challenge); set the label "
+                    "directory (data.gts_dir: SparseOcc's info files name no label path, its labels are in "
+                    "data/nuscenes/occ3d: data.gts_dir=occ3d) or rebuild the info file with its occupancy paths")
+
+
+def _matrix3(cam: Mapping, key: str, where: str) -> np.ndarray:
+    try:
+        m = np.asarray(cam[key], dtype=np.float64)
+    except (TypeError, ValueError):
+        m = np.zeros(0)
+    if m.shape != (3, 3) or not np.all(np.isfinite(m)):
+        raise DataError(f"{where}: '{key}' must be a 3 x 3 rotation matrix, got {cam[key]!r}")
+    return m
+
+
+def _cam2global(cam: Mapping, key2global: np.ndarray, where: str) -> np.ndarray:
+    """``[4, 4]`` camera -> global of one camera entry; ``key2global``: the key frame's LiDAR -> global.
+
+    BEVDet's entries give the camera's own ego pose (``sensor2ego_*``, ``ego2global_*``, quaternions); SparseOcc's
+    only ``sensor2lidar_rotation`` (a column-vector matrix: ``p_lidar = R p_cam + t``, mmdet3d's converter) and
+    ``sensor2lidar_translation``, which already hold the ego motion between the LiDAR and the camera timestamps.
+    """
+    if all(k in cam for k in _BEVDET_CAM_POSE):
+        c2e, e2g = _pose(cam, "sensor2ego", where), _pose(cam, "ego2global", where)
+        return rigid(e2g["rotation"], e2g["translation"]) @ rigid(c2e["rotation"], c2e["translation"])
+    if all(k in cam for k in _SPARSEOCC_CAM_POSE):
+        c2l = np.eye(4)
+        c2l[:3, :3] = _matrix3(cam, "sensor2lidar_rotation", where)
+        c2l[:3, 3] = _vector(cam, "sensor2lidar_translation", 3, where)
+        return key2global @ c2l
+    raise DataError(f"{where} needs its pose: {list(_BEVDET_CAM_POSE)} (BEVDet / mmdet3d) or "
+                    f"{list(_SPARSEOCC_CAM_POSE)} (SparseOcc)")
 
 
 def occ3d_frames(infos: Sequence[Mapping[str, Any]], root: str | os.PathLike, gts_dir: str | None = None,
@@ -242,10 +300,11 @@ def occ3d_frames(infos: Sequence[Mapping[str, Any]], root: str | os.PathLike, gt
         infos: the entries (:func:`load_bevdet_infos`).
         root: the dataset root that image / label paths are re-rooted under (see :func:`_reroot`).
         gts_dir: if given, labels are read from ``<root>/<gts_dir>/<scene_name>/<token>/labels.npz`` (SparseOcc)
-            instead of the info's own paths.
+            instead of the info's own paths; an entry without ``scene_name`` finds its scene in that tree.
         source: named in error messages (the info file).
     """
     root = Path(root)
+    scenes = _SceneIndex(root / gts_dir) if gts_dir is not None else None
     frames = []
     for n, info in enumerate(infos):
         if not isinstance(info, Mapping):
@@ -263,10 +322,10 @@ def occ3d_frames(infos: Sequence[Mapping[str, Any]], root: str | os.PathLike, gt
         if not isinstance(cams, Mapping) or sorted(cams) != sorted(CAMERA_NAMES):
             raise DataError(f"{where} has cameras {sorted(cams) if isinstance(cams, Mapping) else cams!r}; Occ3D-"
                             f"nuScenes needs the six cameras {list(CAMERA_NAMES)}")
-        ego_pose = _pose(info, "ego2global", where)
-        ego = {"calib": {"translation": [0.0, 0.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]}, "pose": ego_pose}
-        lidar = {"calib": _pose(info, "lidar2ego", where), "pose": ego_pose}
-        files, ks, c2e, ce2g, e2i, l2i = [], [], [], [], [], []
+        ego_pose, l2e_pose = _pose(info, "ego2global", where), _pose(info, "lidar2ego", where)
+        ego2global = rigid(ego_pose["rotation"], ego_pose["translation"])
+        lidar2ego = rigid(l2e_pose["rotation"], l2e_pose["translation"])
+        files, ks, c2g = [], [], []
         for name in CAMERA_NAMES:
             cam, cw = cams[name], f"{where} camera {name}"
             if not isinstance(cam, Mapping) or any(k not in cam for k in _CAM_KEYS):
@@ -278,21 +337,17 @@ def occ3d_frames(infos: Sequence[Mapping[str, Any]], root: str | os.PathLike, gt
             if k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0:
                 raise DataError(f"{cw}: 'cam_intrinsic' must be a 3 x 3 matrix with positive focal lengths, got "
                                 f"{cam['cam_intrinsic']!r}")
-            entry = {"calib": {**_pose(cam, "sensor2ego", cw), "camera_intrinsic": k},
-                     "pose": _pose(cam, "ego2global", cw)}
             files.append(_reroot(str(cam["data_path"]), root, "samples"))
             ks.append(k)
-            c2e.append(rigid(entry["calib"]["rotation"], entry["calib"]["translation"]))
-            ce2g.append(rigid(entry["pose"]["rotation"], entry["pose"]["translation"]))
-            e2i.append(lidar2img_from_info(entry, ego))
-            l2i.append(lidar2img_from_info(entry, lidar))
-        label_file, scene = _label_file(info, root, gts_dir, where)
+            c2g.append(_cam2global(cam, ego2global @ lidar2ego, cw))
+        label_file, scene = _label_file(info, root, scenes, where)
+        k4 = np.tile(np.eye(4), (len(ks), 1, 1))
+        k4[:, :3, :3] = ks
+        ego2img = k4 @ np.linalg.inv(np.stack(c2g)) @ ego2global
         frames.append(Occ3DFrame(
             token=str(info["token"]), scene_name=scene, timestamp=timestamp, image_files=tuple(files),
-            intrinsics=np.stack(ks), cam2ego=np.stack(c2e), cam_ego2global=np.stack(ce2g),
-            lidar2ego=rigid(lidar["calib"]["rotation"], lidar["calib"]["translation"]),
-            ego2global=rigid(ego_pose["rotation"], ego_pose["translation"]), ego2img=np.stack(e2i),
-            lidar2img=np.stack(l2i), label_file=label_file))
+            intrinsics=np.stack(ks), cam2global=np.stack(c2g), lidar2ego=lidar2ego, ego2global=ego2global,
+            ego2img=ego2img, lidar2img=ego2img @ lidar2ego, label_file=label_file))
     return sorted(frames, key=lambda f: (f.scene_name, f.timestamp))
 
 
@@ -306,10 +361,8 @@ def occ3d_ray_origins(frames: Sequence[Occ3DFrame], index: int) -> np.ndarray:
 
 def _frame_to_image(frame: Occ3DFrame, ego2global_now: np.ndarray) -> np.ndarray:
     """``[6, 4, 4]``: the label (ego) frame of the key frame with pose ``ego2global_now`` -> pixels of ``frame``'s
-    images (``K @ inv(cam2ego) @ inv(cam_ego2global) @ ego2global_now``, each camera's own ego pose)."""
-    k4 = np.tile(np.eye(4), (len(frame.intrinsics), 1, 1))
-    k4[:, :3, :3] = frame.intrinsics
-    return k4 @ np.linalg.inv(frame.cam2ego) @ np.linalg.inv(frame.cam_ego2global) @ ego2global_now
+    images (``ego2img @ inv(ego2global) @ ego2global_now``)."""
+    return frame.ego2img @ np.linalg.inv(frame.ego2global) @ ego2global_now
 
 
 class Occ3DDataset(MultiViewDataset):
@@ -373,6 +426,12 @@ class Occ3DDataset(MultiViewDataset):
 
 
 # --------------------------------------------------------------------------- the synthetic world
+#: mmdet3d's annotation fields of a key frame without boxes (``nuscenes_converter._fill_trainval_infos``)
+_NO_BOXES = {"gt_boxes": np.zeros((0, 7)), "gt_names": np.zeros(0, dtype="<U32"), "gt_velocity": np.zeros((0, 2)),
+             "num_lidar_pts": np.zeros(0, dtype=np.int64), "num_radar_pts": np.zeros(0, dtype=np.int64),
+             "valid_flag": np.zeros(0, dtype=bool)}
+
+
 def _quat(m: np.ndarray) -> list[float]:
     return [float(x) for x in matrix_to_quat(m[:3, :3])]
 
@@ -380,18 +439,21 @@ def _quat(m: np.ndarray) -> list[float]:
 def write_occ3d_synthetic(root: str | os.PathLike, synth: SyntheticConfig, show_progress: bool = True) -> Path:
     """Write the synthetic world in Occ3D-nuScenes layout under ``root``; returns ``root``.
 
-    ``samples/<CAM>/<token>__<CAM>__<timestamp>.png``, ``gts/<scene_name>/<token>/labels.npz``, the BEVDet info
-    files :data:`BEVDET_INFO_NAMES` (paths relative to ``root``) and ``manifest.json`` (last). The labels are
+    ``samples/<CAM>/<token>__<CAM>__<timestamp>.png``, ``gts/<scene_name>/<token>/labels.npz`` (and the link
+    ``occ3d -> gts``, SparseOcc's label directory), the info files and ``manifest.json`` (last). One info file per
+    split serves BEVDet / FlashOcc (:data:`BEVDET_INFO_NAMES`) and SparseOcc (:data:`SPARSEOCC_INFO_NAMES`, the same
+    content): the cameras carry BEVDet's ``sensor2ego_*`` / ``ego2global_*``, mmdet3d's ``sensor2lidar_*`` and
+    SparseOcc's ``sensor2global_*`` (``gen_sweep_info.py:28-36``); each key frame has mmdet3d's annotation fields
+    (``gt_boxes [N, 7]``, ``gt_names``, ``gt_velocity [N, 2]``, ``num_lidar_pts``, ``num_radar_pts``,
+    ``valid_flag``), which ``NuScenesDataset.get_ann_info`` reads when SparseOcc trains, and BEVDet's ``ann_infos``
+    ``(boxes, labels)``, all with ``N = 0``: the synthetic world has no box annotations. ``sweeps`` is empty (the
+    world has key frames only), so SparseOcc repeats the key frame where it would take sweeps. The labels are
     the world's in the ego grid (noise voxels are label 0, Occ3D's ``others``); ``mask_camera`` marks the voxels
     a pixel ray of the frame's six cameras crosses up to and including its first occupied voxel, ``mask_lidar``
     those the SparseOcc LiDAR rays from the scene's key-frame LiDAR positions cross (see
     :mod:`vg3s.data.export`; the synthetic labels are exact everywhere, so the camera mask is not restricted to
     the LiDAR mask).
     """
-    # the writer's dependencies (torch, the generator, the renderer) load only when writing
-
-
-
     root = Path(root)
     ego_grid = np.eye(4)  # Occ3D's grid frame is the ego frame
     gen = generation_range(OCC3D_PC_RANGE, OCC3D_VOXEL_SIZE, ego_grid)
@@ -417,19 +479,29 @@ def write_occ3d_synthetic(root: str | os.PathLike, synth: SyntheticConfig, show_
                     for c, rig in enumerate(scene.rig):
                         rel = f"samples/{rig.name}/{token}__{rig.name}__{ts}.png"
                         save_image(render_view(scene, f, c).rgb, root / rel)
-                        c2l = np.linalg.inv(lidar2ego) @ rig.cam2ego
+                        c2l, c2g = np.linalg.inv(lidar2ego) @ rig.cam2ego, e2g @ rig.cam2ego
                         cams[rig.name] = {
                             "data_path": rel, "type": rig.name, "sample_data_token": f"{token}_{rig.name}",
                             "timestamp": ts, "cam_intrinsic": rig.intrinsic.copy(),
                             "sensor2ego_translation": rig.cam2ego[:3, 3].tolist(),
                             "sensor2ego_rotation": _quat(rig.cam2ego), **pose,
-                            "sensor2lidar_rotation": c2l[:3, :3].copy(), "sensor2lidar_translation": c2l[:3, 3].copy()}
+                            "sensor2lidar_rotation": c2l[:3, :3].copy(), "sensor2lidar_translation": c2l[:3, 3].copy(),
+                            # SparseOcc stores this rotation for row vectors (p_global = p_cam @ R + t): transposed
+                            "sensor2global_rotation": c2g[:3, :3].T.copy(),
+                            "sensor2global_translation": c2g[:3, 3].copy()}
                     infos.append({
                         "token": token, "timestamp": ts, "scene_token": scene.token, "scene_name": name,
                         "lidar_path": f"samples/LIDAR_TOP/{token}__LIDAR_TOP__{ts}.pcd.bin", "sweeps": [],
                         "cams": cams, "lidar2ego_translation": lidar2ego[:3, 3].tolist(),
-                        "lidar2ego_rotation": _quat(lidar2ego), **pose, "occ_path": f"gts/{name}/{token}"})
+                        "lidar2ego_rotation": _quat(lidar2ego), **pose, **_NO_BOXES, "ann_infos": ([], []),
+                        "occ_path": f"gts/{name}/{token}"})
                     bar.update(1)
-            save_pickle({"infos": infos, "metadata": {"version": "vg3s-synthetic"}}, root / BEVDET_INFO_NAMES[split])
-    write_manifest(root, "occ3d", synth, {"info_files": BEVDET_INFO_NAMES})
+            data = {"infos": infos, "metadata": {"version": "vg3s-synthetic"}}
+            for names in (BEVDET_INFO_NAMES, SPARSEOCC_INFO_NAMES):
+                save_pickle(data, root / names[split])
+    link = root / SPARSEOCC_GTS_DIR
+    if not link.is_symlink():
+        link.symlink_to("gts", target_is_directory=True)
+    write_manifest(root, "occ3d", synth,
+                   {"info_files": BEVDET_INFO_NAMES, "sparseocc_info_files": SPARSEOCC_INFO_NAMES})
     return root
