@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import plyfile
 import pytest
 
 from vg3s.data.nuscenes import SURROUNDOCC_LABELS
@@ -59,6 +60,12 @@ def test_predict_writes_surroundocc_files_and_pictures(trained, tiny_cfg, tmp_pa
         for kind in ("cameras", "bev", "voxels"):
             png = run / "pictures" / f"{token}_{kind}.png"
             assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        # the exports (tests/viz checks their content): the last block's 48 Gaussians, both voxel meshes, the viewer
+        gaussians = plyfile.PlyData.read(str(run / "predictions" / f"{token}_gaussians.ply"))["vertex"]
+        assert len(gaussians.data) == 48 and gaussians.properties[9].name == "opacity"
+        for kind in ("pred", "gt"):
+            assert "face" in plyfile.PlyData.read(str(run / "predictions" / f"{token}_voxels_{kind}.ply"))
+        assert (run / "viewer" / f"{token}.html") in map(Path, m["viewers"])
     assert (run / "pictures" / "iou_per_class.png").stat().st_size > 1000
     assert 0.0 <= m["sc_iou"] <= 1.0
 

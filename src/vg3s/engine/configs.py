@@ -145,14 +145,25 @@ class PredictConfig(Node):
     Attributes:
         num_samples: the first N validation samples; ``None`` = all.
         pictures: also draw the bird's-eye / 3D / per-class pictures.
+        ply: also export the last block's Gaussians (3D Gaussian Splatting PLY) and the predicted and
+            ground-truth voxels (PLY meshes); needs ``plyfile`` (``pip install 'vg3s[viz]'``).
+        viewer: also write the interactive HTML viewer of each sample (``vg3s.viz``).
+        min_opacity: the Gaussian PLY keeps the Gaussians with at least this opacity (0 = all).
     """
 
     num_samples: int | None = 4
     pictures: bool = True
+    ply: bool = True
+    viewer: bool = True
+    min_opacity: float = 0.0
 
     def problems(self) -> list[str]:
-        ok = self.num_samples is None or self.num_samples >= 1
-        return [] if ok else [f"num_samples: must be >= 1 or null (all), got {self.num_samples}"]
+        p = []
+        if not (self.num_samples is None or self.num_samples >= 1):
+            p.append(f"num_samples: must be >= 1 or null (all), got {self.num_samples}")
+        if not 0.0 <= self.min_opacity <= 1.0:
+            p.append(f"min_opacity: must be in [0, 1], got {self.min_opacity}")
+        return p
 
 
 @dataclass
