@@ -7,6 +7,7 @@ Subcommands (handled before Hydra sees the arguments)::
     python -m vg3s report SWEEP_DIR        # paper-style tables from a multirun directory
     python -m vg3s pretrain ...            # pretrain a small VFM on synthetic data (demo weights)
     python -m vg3s probe +vfm=NAME         # one VFM forward on a data sample: token shapes and timing
+    python -m vg3s weights list|download  # official VFM checkpoints: cache state, download ahead of a job
     python -m vg3s view RUN_DIR [--sample ID]  # interactive HTML viewer of a task=predict run's samples
 
 Everything else is the Hydra app::
@@ -45,7 +46,7 @@ def _plugins(argv: list[str]) -> int:
 #: subcommands implemented elsewhere: name -> module with ``main(argv) -> int`` (imported on use)
 SUBCOMMAND_MODULES = {"data": "vg3s.data.cli", "report": "vg3s.report.cli", "pretrain": "vg3s.vfm.pretrain.cli",
                       "doctor": "vg3s.system.doctor",
-                      "probe": "vg3s.engine.probe", "view": "vg3s.viz.cli"}
+                      "probe": "vg3s.engine.probe", "weights": "vg3s.vfm.hub_cli", "view": "vg3s.viz.cli"}
 
 
 def _subcommand(name: str, argv: list[str]) -> int:

@@ -23,6 +23,7 @@ from torch import Tensor, nn
 from vg3s.errors import ConfigError
 from vg3s.interfaces import VFM, VFMTokens
 from vg3s.ops.checks import check_finite
+from vg3s.vfm.hub import resolve_weights
 from vg3s.vfm.loading import CheckpointLayout, load_weights, warn_random_init
 from vg3s.weights import DEMO, RANDOM, default_weights
 
@@ -82,15 +83,16 @@ def pick_variant(family: str, variant: str, table: Mapping[str, Callable[..., V]
 
 
 def finish_build(vfm: V, weights: str | None) -> V:
-    """Load ``weights`` into ``vfm.encoder`` (strict) or warn that it is random (not for ``"random"``, random on
+    """Load ``weights`` (a path, ``official``, ``hf://...`` or ``https://...``: :mod:`vg3s.vfm.hub`) into
+    ``vfm.encoder`` (strict) or warn that it is random (not for ``"random"``, random on
     purpose); cast for frozen bf16."""
     layout = vfm.layout
     if weights == DEMO:  # the small weights vg3s ships for the demo preset (vg3s/weights/manifest.json)
         weights = default_weights(layout.family.lower(), vfm.variant)  # None: no shipped file -> random init
     if weights == RANDOM:
         pass  # random on purpose: no warning
-    elif weights:
-        load_weights(vfm.encoder, weights, layout, vfm.variant)
+    elif weights:  # official / hf:// / https:// are downloaded (once) and verified first
+        load_weights(vfm.encoder, resolve_weights(weights, layout.family.lower(), vfm.variant), layout, vfm.variant)
     else:
         warn_random_init(layout.family, vfm.variant, layout.files)
     return vfm.apply_compute_dtype()

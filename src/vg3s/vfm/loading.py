@@ -10,12 +10,15 @@ unexpected keys and shape mismatches, named as in the file, before anything is c
 Files are read without executing code: ``.pt`` / ``.pth`` / ``.bin`` / ``.ckpt`` through
 ``torch.load(weights_only=True)`` (memory-mapped when the file allows it), ``.safetensors``
 through safetensors; a file that pickles other Python objects is refused with how to convert it
-(:func:`torch_load_weights_only`). Training wrappers are unwrapped (``{"model": ...}`` as DVGT saves,
+(:func:`torch_load_weights_only`). A folder is read as a Hugging Face ``save_pretrained`` folder, and the
+transformers layouts of DINOv2 / DINOv3 are renamed to the official keys (:mod:`vg3s.vfm.hf_layouts`). Training
+wrappers are unwrapped (``{"model": ...}`` as DVGT saves,
 ``{"state_dict": ...}``) and a DDP ``module.`` prefix is stripped.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import pickle
 import re
@@ -30,6 +33,7 @@ from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from vg3s.errors import CheckpointError
+from vg3s.vfm.hf_layouts import is_transformers_layout, to_official
 
 __all__ = [
     "CheckpointLayout",
@@ -150,6 +154,8 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
             convert the file), or not a state dict.
     """
     path = Path(path).expanduser()
+    if path.is_dir():
+        return _read_folder(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint file {path} does not exist; fix vfm.weights or unset it")
     suffix = path.suffix.lower()
@@ -165,6 +171,29 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
         raise CheckpointError(f"checkpoint {path}: unsupported file type {suffix!r}; use one of "
                               f"{', '.join(_TORCH_SUFFIXES)} or .safetensors")
     return _unwrap(obj, path)
+
+
+#: the weight files of a Hugging Face ``save_pretrained`` folder, in the order they are looked for
+_FOLDER_FILES = ("model.safetensors", "model.safetensors.index.json", "pytorch_model.bin")
+
+
+def _read_folder(folder: Path) -> dict[str, Tensor]:
+    """The state dict of a ``save_pretrained`` folder: ``model.safetensors``, its shards (listed by
+    ``model.safetensors.index.json``) or ``pytorch_model.bin``."""
+    file = next((folder / f for f in _FOLDER_FILES if (folder / f).is_file()), None)
+    if file is None:
+        raise CheckpointError(f"checkpoint folder {folder} holds none of {', '.join(_FOLDER_FILES)}; point "
+                              "vfm.weights at the weights file or at a transformers save_pretrained folder")
+    if not file.name.endswith(".index.json"):
+        return read_state_dict(file)
+    try:
+        shards = sorted(set(json.loads(file.read_text())["weight_map"].values()))
+    except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as e:
+        raise CheckpointError(f"{file} is not a valid shard index ({type(e).__name__}: {e})") from e
+    state: dict[str, Tensor] = {}
+    for shard in shards:
+        state.update(read_state_dict(folder / shard))
+    return state
 
 
 def select_state(state: Mapping[str, Tensor], layout: CheckpointLayout
@@ -250,7 +279,11 @@ def check_strict(module: nn.Module, state: Mapping[str, Tensor], where: str,
 
 def load_weights(module: nn.Module, path: str | Path, layout: CheckpointLayout, variant: str = "") -> dict[str, int]:
     """Load the official checkpoint at ``path`` into ``module`` strictly; return the dropped-key counts."""
-    kept, dropped, names = select_state(read_state_dict(path), layout)
+    state = read_state_dict(path)
+    if layout.family in ("DINOv2", "DINOv3") and is_transformers_layout(state):
+        state = to_official(state, layout.family, module.state_dict())
+        logger.info("%s checkpoint %s: read the Hugging Face transformers layout", layout.family, path)
+    kept, dropped, names = select_state(state, layout)
     where = f"{layout.family} checkpoint {path}" + (f" for variant {variant!r}" if variant else "")
     stripped = layout.prefix if any(names[k] != k for k in kept) else ""
     check_strict(module, kept, where, names, stripped)

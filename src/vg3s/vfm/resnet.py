@@ -31,6 +31,7 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from vg3s.interfaces import VFM, ContractError, VFMSpec, VFMTokens
+from vg3s.vfm.hub import resolve_weights
 from vg3s.vfm.loading import CheckpointLayout, check_strict, read_state_dict, select_state, warn_random_init
 from vg3s.weights import RANDOM
 
@@ -332,6 +333,6 @@ def build_resnet(variant: str = "resnet101", weights: str | None = None, frozen:
                    memory_format=memory_format)
     if weights is None:
         warn_random_init(LAYOUT.family, variant, LAYOUT.files)
-    elif weights != RANDOM:
-        load_resnet_weights(model, weights)
+    elif weights != RANDOM:  # official / hf:// / https:// are downloaded (once) and verified first
+        load_resnet_weights(model, resolve_weights(weights, "resnet101", variant))
     return model
