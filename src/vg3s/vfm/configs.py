@@ -19,7 +19,10 @@ class VFMConfigBase:
     """Fields every built-in VFM shares.
 
     Attributes:
-        weights: path of an official checkpoint (``.pt``, ``.pth`` or ``.safetensors``); ``"demo"`` the small
+        weights: path of an official checkpoint (``.pt``, ``.pth`` or ``.safetensors``; for DINOv2 / DINOv3 also a
+            transformers ``save_pretrained`` folder); ``"official"`` the variant's official file, downloaded once,
+            cached and sha256-verified (``vg3s.vfm.hub``); ``"hf://ORG/REPO[@REV]/FILE"`` or ``"https://..."`` any
+            such file, fetched the same way; ``"demo"`` the small
             weights vg3s ships for the variant (VGGT / DINOv2 ``tiny``: the demo scale's default); ``None``
             keeps the random initialisation and logs a loud warning.
         frozen: keep the VFM frozen (eval mode, no gradients, not in the optimizer). ``False`` fine-tunes it.
