@@ -3,6 +3,7 @@ files, and the synthetic writer read back."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -20,6 +21,7 @@ from vg3s.data.kitti360 import (
     read_sscbench_voxels,
     split_sequences,
     sscbench_frames,
+    unpack_bits,
     write_kitti360_synthetic,
 )
 from vg3s.errors import DataError
@@ -51,8 +53,8 @@ def mini_kitti(tmp_path):
     """Two samples of sequence 06 written byte by byte from the format (not with vg3s's writer)."""
     cal = tmp_path / "calibration"
     cal.mkdir()
-    (cal / "perspective.txt").write_text(
-        "image_00: 1408 376\nS_00: 1.392000e+03 5.120000e+02\n"
+    (cal / "perspective.txt").write_text(  # KITTI-360's own files start with a text line
+        "calib_time: 09-Jan-2012 13:57:47\nimage_00: 1408 376\nS_00: 1.392000e+03 5.120000e+02\n"
         f"P_rect_00: {_row(P_RECT)}\nR_rect_00: {_row(R_RECT)}\nS_rect_00: 1.408000e+03 3.760000e+02\n"
         f"P_rect_01: {_row(P_RECT)}\nR_rect_01: {_row(np.eye(3))}\n")
     (cal / "calib_cam_to_velo.txt").write_text(_row(np.c_[R_CV, T_CV]) + "\n")
@@ -101,13 +103,20 @@ def test_labels_read_back_voxel_by_voxel(mini_kitti):
     pre = mini_kitti / "preprocess" / "labels" / SEQ
     pre.mkdir(parents=True)
     np.save(pre / "000010_1_1.npy", e5.astype(np.float32))
+    np.save(pre / "000020_1_1.npy", e5.astype(np.float32))  # after a missing sample (15): a new run
     frames = sscbench_frames(mini_kitti, [SEQ])
-    assert [f.frame for f in frames] == [0, 5, 10]
+    assert [(f.frame, f.segment) for f in frames] == [(0, 0), (5, 0), (10, 0), (20, 1)]
     np.testing.assert_array_equal(frames[2].load_labels(), e5)
 
 
+def _monoscene_pixels(velo2cam: np.ndarray, cam_k: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """MonoScene ``helpers.py`` ``vox2pix`` for one point: ``K @ (T_velo_2_cam @ p)``, divided by depth."""
+    c = velo2cam[:3, :3] @ p + velo2cam[:3, 3]
+    return (cam_k @ c)[:2] / c[2]
+
+
 def test_camera_model_matches_a_hand_projection(mini_kitti):
-    calib = load_kitti360_calib(mini_kitti)
+    calib = load_kitti360_calib(mini_kitti, apply_r_rect=True)
     assert calib.image_size == (376, 1408)
     p = np.array([10.0, 2.0, 0.5])  # a point in the Velodyne (label) frame
     p_rect = R_RECT @ (R_CV.T @ (p - T_CV))  # the devkit: R_rect_00 @ inv(cam_to_velo)
@@ -116,11 +125,47 @@ def test_camera_model_matches_a_hand_projection(mini_kitti):
     assert h[2] == pytest.approx(p_rect[2]) and (h[0] / h[2], h[1] / h[2]) == (pytest.approx(u), pytest.approx(v))
     assert (round(h[0] / h[2]), round(h[1] / h[2])) == (round(u), round(v))  # the devkit's integer pixel
     assert 0 <= u < 1408 and 0 <= v < 376
+    # the default is the benchmark's: MonoScene projects with P @ inv(cam2velo), no R_rect_00; the switch moves
+    # this point by the 0.57 degree rotation about x: 552.5 px * tan(0.01) ~ 5.5 px, vertically
+    bench = load_kitti360_calib(mini_kitti)
+    assert not bench.apply_r_rect and "without R_rect_00" in bench.source and "calibration" in bench.source
+    hb = sscbench_frames(mini_kitti, [SEQ], bench)[0].lidar2img[0] @ np.append(p, 1.0)
+    want = _monoscene_pixels(np.linalg.inv(np.r_[np.c_[R_CV, T_CV], [[0, 0, 0, 1]]]), P_RECT[:, :3], p)
+    np.testing.assert_allclose(hb[:2] / hb[2], want, atol=1e-9)
+    shift = hb[:2] / hb[2] - (u, v)
+    assert abs(shift[0]) < 0.5 and 4.5 < abs(shift[1]) < 6.5
     np.testing.assert_allclose(calib.cam_to_pose[:3, 3], [1.5, 0.0, 1.7])
     # Velodyne -> world of frame 5 (pose: a shift by (4, 2, 3)): camera = R_CV^T (p - T_CV), pose = camera + (1.5, 0,
     # 1.7), world = pose + (4, 2, 3)
     v2w = sscbench_frames(mini_kitti, [SEQ], calib)[1].velo2world
     np.testing.assert_allclose(v2w[:3, :3] @ p + v2w[:3, 3], R_CV.T @ (p - T_CV) + [5.5, 2.0, 4.7], atol=1e-9)
+
+
+def test_sscbench_readme_layout_without_calibration(mini_kitti, caplog):
+    """SSCBench's README layout has no calibration/: the benchmark's own calibration (MonoScene
+    kitti_360_dataset.py:247-301) is used, and the log says so."""
+    import logging
+    import shutil
+
+    from vg3s.data.builder import build_kitti360
+    from vg3s.data.datasets import Kitti360DataConfig
+    from vg3s.data.kitti360 import SSCBENCH_CAM_TO_VELO, SSCBENCH_P
+
+    shutil.rmtree(mini_kitti / "calibration")
+    calib = load_kitti360_calib(mini_kitti)
+    assert "SSCBench's built-in calibration" in calib.source and calib.image_size == (376, 1408)
+    p = np.array([12.0, -3.0, 0.2])
+    v2c = np.linalg.inv(np.r_[np.asarray(SSCBENCH_CAM_TO_VELO), [[0, 0, 0, 1]]])
+    h = sscbench_frames(mini_kitti, [SEQ])[0].lidar2img[0] @ np.append(p, 1.0)
+    np.testing.assert_allclose(h[:2] / h[2], _monoscene_pixels(v2c, np.asarray(SSCBENCH_P)[:, :3], p), atol=1e-9)
+    with pytest.raises(DataError, match="apply_r_rect=true needs R_rect_00.*no calibration/"):
+        load_kitti360_calib(mini_kitti, apply_r_rect=True)
+    cfg = Kitti360DataConfig(root=str(mini_kitti), train_split="val", val_split="val", num_workers=0)
+    with caplog.at_level(logging.INFO, logger="vg3s.data.kitti360"):
+        _, val = build_kitti360(cfg, (376, 1408))
+    assert len(val) == 2 and "KITTI-360 calibration: SSCBench's built-in calibration" in caplog.text
+    with pytest.raises(DataError, match="data.num_frames=2 needs"):
+        build_kitti360(dataclasses.replace(cfg, num_frames=2), (376, 1408))
 
 
 @pytest.mark.parametrize("name, content, match", [
@@ -146,6 +191,9 @@ def test_malformed_calibration_poses_and_layout(mini_kitti, tmp_path_factory):
     (cal / "perspective.txt").write_text(good.replace("P_rect_00: ", "P_rect_00: 1 "))
     with pytest.raises(DataError, match="'P_rect_00' has 13 values, expected 12"):
         load_kitti360_calib(mini_kitti)
+    (cal / "perspective.txt").write_text(good.replace("R_rect_00: ", "R_rect_00: x "))
+    with pytest.raises(DataError, match="perspective.txt: 'R_rect_00' is not numeric"):
+        load_kitti360_calib(mini_kitti)
     (cal / "perspective.txt").write_text(good)
     (cal / "calib_cam_to_velo.txt").write_text("1 2 3\n")
     with pytest.raises(DataError, match="calib_cam_to_velo.txt holds 3 numbers, expected 12"):
@@ -169,15 +217,24 @@ def test_malformed_calibration_poses_and_layout(mini_kitti, tmp_path_factory):
         read_sscbench_voxels(mini_kitti / "none.label", None)
 
 
-def test_synthetic_writer_round_trip(tmp_path):
+#: the synthetic writer's settings of the tests below: two train scenes (2 and 1 key frames), one val scene
+SYNTH = SyntheticConfig(num_train=3, num_val=1, frames_per_scene=2, seed=4, native_size=[24, 88])
+
+
+@pytest.fixture(scope="module")
+def synthetic_kitti(tmp_path_factory):
+    return write_kitti360_synthetic(tmp_path_factory.mktemp("k360"), SYNTH, show_progress=False)
+
+
+@pytest.mark.slow
+def test_synthetic_writer_round_trip(synthetic_kitti):
     from vg3s.data.export import frame_labels_in, generation_range, split_scenes, synthetic_lidar2ego
     from vg3s.data.kitti360 import _FROM_SYNTHETIC
 
-    synth = SyntheticConfig(num_train=2, num_val=0, frames_per_scene=2, seed=4, native_size=[24, 88])
-    root = write_kitti360_synthetic(tmp_path / "k360", synth, show_progress=False)
-    seqs = split_sequences(root, "train")
-    frames = sscbench_frames(root, seqs)
-    assert seqs == ["2013_05_28_drive_1000_sync"] and [f.frame for f in frames] == [0, 5]
+    root, synth = synthetic_kitti, SYNTH
+    seqs = split_sequences(root, "train")[:1]
+    frames = sscbench_frames(root, seqs, load_kitti360_calib(root, apply_r_rect=True))  # the rendering's truth
+    assert seqs == ["2013_05_28_drive_0000_sync"] and [f.frame for f in frames] == [0, 5]
     # the labels read back are the world's (mapped to SSCBench classes), ignored where invalid and empty
     velo2ego = np.eye(4)
     velo2ego[:3, 3] = synthetic_lidar2ego()[:3, 3]
@@ -210,3 +267,89 @@ def test_synthetic_writer_round_trip(tmp_path):
                                               pytest.approx(calib.K[1, 1] * rect[1] / rect[2] + calib.K[1, 2]))
         assert 0 <= h[0] / h[2] < 88 and 12 <= h[1] / h[2] < 24  # on the lower half of the image
         assert Image.open(f.image_file).size == (88, 24)
+
+
+# --------------------------------------------------------------------------- the official readers, re-implemented
+def _devkit_read_variable(text: str, name: str, m: int, n: int) -> np.ndarray | None:
+    """kitti360scripts ``devkits/commons/loadCalibration.py:9-33`` ``readVariable``: the first line starting with
+    ``name``, its numbers after ``name:``; other lines are never parsed."""
+    line = next((ln for ln in text.splitlines(keepends=True) if ln.startswith(name)), None)
+    if line is None:
+        return None
+    values = line.replace(f"{name}:", "").split()
+    assert len(values) == m * n
+    return np.array([float(x) for x in values]).reshape(m, n)
+
+
+def _devkit_calibration(cal) -> dict[str, np.ndarray]:
+    """``loadPerspectiveIntrinsic`` (:62-82), ``loadCalibrationCameraToPose`` (:35-51), ``loadCalibrationRigid``
+    (:54-59) of a calibration/ folder."""
+    last = np.array([[0, 0, 0, 1.0]])
+    persp, pose = (cal / "perspective.txt").read_text(), (cal / "calib_cam_to_pose.txt").read_text()
+    out = {k: np.concatenate([_devkit_read_variable(persp, k, 3, 4), last]) for k in ("P_rect_00", "P_rect_01")}
+    out.update({k: _devkit_read_variable(persp, k, 3, 3) for k in ("R_rect_00", "R_rect_01")})
+    out.update({c: np.concatenate([_devkit_read_variable(pose, c, 3, 4), last])
+                for c in ("image_00", "image_01", "image_02", "image_03")})
+    out["cam_to_velo"] = np.concatenate([np.loadtxt(cal / "calib_cam_to_velo.txt").reshape(3, 4), last])
+    return out
+
+
+def _monoscene_downsample(label: np.ndarray, ds: int = 8) -> np.ndarray:
+    """MonoScene ``data/NYU/preprocess.py:102-143`` ``_downsample_label`` (its loop, over the blocks)."""
+    small = tuple(n // ds for n in label.shape)
+    out = np.zeros(small, dtype=np.uint8)
+    for x in range(small[0]):
+        for y in range(small[1]):
+            for z in range(small[2]):
+                b = label[x * ds:(x + 1) * ds, y * ds:(y + 1) * ds, z * ds:(z + 1) * ds].ravel()
+                n0, n255 = int(np.sum(b == 0)), int(np.sum(b == 255))
+                if n0 + n255 > 0.95 * ds ** 3:
+                    out[x, y, z] = 0 if n0 > n255 else 255
+                else:
+                    out[x, y, z] = np.argmax(np.bincount(b[(b > 0) & (b < 255)].astype(int)))
+    return out
+
+
+@pytest.mark.slow
+def test_synthetic_writer_output_as_the_official_tools_read_it(synthetic_kitti):
+    """MonoScene's frame discovery and inputs (kitti_360_dataset.py:34-89, 142-237), SSCBench's split lists and
+    the KITTI-360 devkit's calibration readers over what `data generate --format kitti360` writes."""
+    from vg3s.data.kitti360 import SSCBENCH_CAM_TO_VELO, SSCBENCH_P, SSCBENCH_SPLITS, sequence_name
+
+    root = synthetic_kitti
+    cal = _devkit_calibration(root / "calibration")
+    calib = load_kitti360_calib(root, apply_r_rect=True)
+    np.testing.assert_allclose(cal["P_rect_00"][:3, :3], calib.K)
+    np.testing.assert_allclose(cal["R_rect_00"], calib.R_rect)
+    np.testing.assert_allclose(cal["cam_to_velo"], calib.cam_to_velo, atol=1e-9)
+    np.testing.assert_allclose(cal["image_00"], calib.cam_to_pose, atol=1e-9)
+    # the synthetic camera is the benchmark's (scaled to the image size): MonoScene's hard-coded matrices
+    np.testing.assert_allclose(calib.cam_to_velo[:3], SSCBENCH_CAM_TO_VELO, atol=1e-9)
+    np.testing.assert_allclose(calib.K * [[1408 / 88], [376 / 24], [1]], np.asarray(SSCBENCH_P)[:, :3], atol=1e-9)
+    # image_01: the stereo partner, 0.6 m to the right in the rectified frame
+    np.testing.assert_allclose(cal["P_rect_01"][0, 3], -0.6 * calib.K[0, 0])
+    np.testing.assert_allclose((np.linalg.inv(cal["image_00"]) @ cal["image_01"])[:3, 3],
+                               calib.R_rect.T @ [0.6, 0.0, 0.0], atol=1e-9)
+    # MonoScene's discovery: its hard-coded sequence lists, voxels/*.bin, image and labels by the frame id
+    scans = {}
+    for split, numbers in SSCBENCH_SPLITS.items():
+        for seq in (sequence_name(n) for n in numbers):
+            scans[split] = scans.get(split, []) + sorted((root / "data_2d_raw" / seq / "voxels").glob("*.bin"))
+    assert [len(scans["train"]), len(scans["val"]), len(scans["test"])] == [3, 1, 0]
+    frames = {f.token: f for f in sscbench_frames(root, split_sequences(root, "train") + split_sequences(root, "val"))}
+    for vox in scans["train"] + scans["val"]:
+        seq, frame_id = vox.parent.parent.name, vox.stem
+        img = np.asarray(Image.open(root / "data_2d_raw" / seq / "image_00/data_rect" / f"{frame_id}.png"))
+        assert img.shape == (24, 88, 3)  # data generate writes SSCBench's 376 x 1408 by default (cli._KITTI_NATIVE)
+        target = np.load(root / "preprocess/labels" / seq / f"{frame_id}_1_1.npy")
+        target_1_8 = np.load(root / "preprocess/labels" / seq / f"{frame_id}_1_8.npy")
+        f = frames[f"{seq}/{frame_id}"]
+        np.testing.assert_array_equal(target, f.load_labels())  # the same labels as voxels/*.label + .invalid
+        np.testing.assert_array_equal(target_1_8, _monoscene_downsample(target))
+        occupied = unpack_bits(np.fromfile(vox, dtype=np.uint8)).reshape(KITTI360_SHAPE).astype(bool)
+        invalid = np.fromfile(f.invalid_file, dtype=np.uint8).reshape(KITTI360_SHAPE).astype(bool)
+        assert occupied.any() and not (occupied & invalid).any() and not (occupied & (target == 0)).any()
+    # the train scenes went to SSCBench's train sequences 0000, 0002 in turn, the val scene to 0006
+    assert split_sequences(root, "train") == [sequence_name(n) for n in (0, 2)]
+    assert split_sequences(root, "val") == [sequence_name(6)]
+

@@ -104,7 +104,7 @@ def build_kitti360(cfg: Kitti360DataConfig, image_size: tuple[int, int], seed: i
 
     root, grid = dataset_root(cfg), voxel_grid(cfg)
     common = dict(root=root, grid=grid, image_size=tuple(image_size), num_frames=cfg.num_frames, seed=seed,
-                  preprocess_dir=cfg.preprocess_dir)
+                  preprocess_dir=cfg.preprocess_dir, apply_r_rect=cfg.apply_r_rect)
     try:
         train_seqs, val_seqs = split_sequences(root, cfg.train_split), split_sequences(root, cfg.val_split)
     except DataError as e:

@@ -36,7 +36,7 @@ __all__ = ["main", "render_sample_figure", "bev_labels", "camera_layout", "FORMA
 
 #: layouts ``data generate`` writes
 FORMATS = ("nuscenes", "occ3d", "kitti360")
-_KITTI_NATIVE = (94, 352)
+_KITTI_NATIVE = (376, 1408)  # SSCBench's images (MonoScene assumes this size)
 
 #: surround-camera display layout: front row left-to-right, back row as seen from behind the car
 _SURROUND = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
@@ -65,8 +65,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--voxel-size", type=float, default=None,
                    help="metres, --format nuscenes (default 1.0 = demo grid; 0.5 = paper grid)")
     g.add_argument("--native-size", type=int, nargs=2, default=None, metavar=("H", "W"),
-                   help=f"rendered image size (default {d.native_size}; kitti360: {list(_KITTI_NATIVE)}, a quarter "
-                        "of KITTI-360's 376 x 1408)")
+                   help=f"rendered image size (default {d.native_size}; kitti360: {list(_KITTI_NATIVE)}, SSCBench's)")
     s = sub.add_parser("show", help="render a sample's cameras and bird's-eye labels to a PNG")
     s.add_argument("--root", required=True, help="dataset root (e.g. the --out of generate)")
     s.add_argument("--format", choices=FORMATS, default="nuscenes", help="the dataset's layout (as generate)")
