@@ -174,7 +174,7 @@ def test_occ3d_temporal_frames_project_through_both_ego_poses(tmp_path):
     p = np.array([3.0, 1.0, 0.5, 1.0])  # a point in the current ego frame, seen by the earlier front camera
     k4 = np.eye(4)
     k4[:3, :3] = prev.intrinsics[0]
-    want = k4 @ np.linalg.inv(prev.cam2ego[0]) @ np.linalg.inv(prev.cam_ego2global[0]) @ cur.ego2global @ p
+    want = k4 @ np.linalg.inv(prev.cam2global[0]) @ cur.ego2global @ p  # the camera's own ego pose inside
     s = 24 / train.native_size[0]
     got = item["lidar2img"][0, 0].double().numpy() @ p
     np.testing.assert_allclose(got[:2] / got[2], s * want[:2] / want[2], rtol=1e-4)
