@@ -36,6 +36,6 @@ def test_view_bad_input_says_how_to_fix_it(run_dir, tmp_path):
         view(run_dir, "scene-9")
     with pytest.raises(DataError, match="--out names one file but .* has 2 samples: add --sample"):
         view(run_dir, out=tmp_path / "x.html")
-    with pytest.raises(DataError, match=r"scene-0001: \d+ voxels to draw exceed the viewer's limit of 10 .*; scene-00"):
-        view(run_dir, max_voxels=10)
+    with pytest.raises(DataError, match=r"scene-0001: \d+ voxel faces to draw exceed the viewer's limit of 10 .*; s"):
+        view(run_dir, max_faces=10)
     assert not (run_dir / "viewer").exists()

@@ -14,7 +14,7 @@ from vg3s.interfaces import GaussianSet
 from vg3s.occupancy.anchors import quaternion_to_rotation
 from vg3s.viz.ply import SH_C0, write_gaussian_ply, write_voxel_ply
 from vg3s.viz.scene import SampleGaussians
-from vg3s.viz.voxels import DIRECTIONS, face_corners, visible_voxels
+from vg3s.viz.voxels import DIRECTIONS, class_faces, face_corners
 
 plyfile = pytest.importorskip("plyfile")
 
@@ -101,14 +101,19 @@ def test_face_corner_tables_wind_outwards():
         assert np.argmax(np.abs(normal)) == axis and np.sign(normal[axis]) == sign
 
 
-def test_visible_voxels_skip_only_those_enclosed_by_their_own_class():
+def test_class_faces_drop_only_faces_between_voxels_of_one_class():
     labels = np.full(GRID.shape, EMPTY, dtype=np.uint8)
     labels[4:7, 4:7, 0:3] = 2
-    shown = visible_voxels(labels, SPEC)
-    assert len(shown[2]) == 26 and np.ravel_multi_index((5, 5, 1), GRID.shape) not in shown[2]
-    labels[5, 5, 2] = 3  # the centre's top neighbour is another class: hiding it would show the centre
-    shown = visible_voxels(labels, SPEC)
-    assert np.ravel_multi_index((5, 5, 1), GRID.shape) in shown[2] and len(shown[3]) == 1
+    index, mask = class_faces(labels, SPEC)[2]
+    centre = np.ravel_multi_index((5, 5, 1), GRID.shape)
+    assert len(index) == 26 and centre not in index  # the enclosed centre has no face to show
+    assert int(np.unpackbits(mask).sum()) == 6 * 9  # a 3 x 3 x 3 block's surface
+    labels[5, 5, 2] = 3  # the centre's top neighbour is another class: hiding it in the viewer shows the centre
+    faces = class_faces(labels, SPEC)
+    index, mask = faces[2]
+    top = DIRECTIONS.index((2, 1))
+    assert mask[list(index).index(centre)] == 1 << top
+    assert faces[3][1].tolist() == [0b111111]  # all its neighbours are another class or free
 
 
 def test_without_plyfile_the_error_says_how_to_install_it(tmp_path, monkeypatch):

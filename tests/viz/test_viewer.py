@@ -15,7 +15,7 @@ from vg3s.errors import DataError
 from vg3s.viz.browser import Chromium, find_chromium
 from vg3s.viz.scene import Scene
 from vg3s.viz.viewer import viewer_html, write_viewer
-from vg3s.viz.voxels import visible_voxels
+from vg3s.viz.voxels import class_faces
 
 
 def _data(html: str) -> dict:
@@ -35,11 +35,12 @@ def test_the_embedded_data_is_the_scene(scene):
     d = _data(viewer_html(scene))
     assert d["grid"] == {"shape": [16, 16, 4], "lower": [-8.0, -8.0, -2.0], "voxel_size": 1.0}
     for key, labels in (("prediction", scene.prediction), ("ground_truth", scene.ground_truth)):
-        expected = visible_voxels(labels, SPEC)
-        got = {int(c): np.frombuffer(base64.b64decode(b), dtype="<u4") for c, b in d[key].items()}
-        assert got.keys() == expected.keys()
-        for c in got:
-            assert (got[c] == expected[c]).all()
+        expected = class_faces(labels, SPEC)
+        assert {int(c) for c in d[key]} == expected.keys()
+        for c, (index, mask) in expected.items():
+            assert (np.frombuffer(base64.b64decode(d[key][str(c)]["index"]), dtype="<u4") == index).all()
+            assert (np.frombuffer(base64.b64decode(d[key][str(c)]["mask"]), dtype=np.uint8) == mask).all()
+    assert [f["normal"] for f in d["faces"]] == [[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]]
     rows = {c: np.frombuffer(base64.b64decode(b), dtype="<f4").reshape(-1, 11)
             for c, b in d["gaussians"]["classes"].items()}
     assert sum(len(r) for r in rows.values()) == d["gaussians"]["count"] == 40
@@ -54,8 +55,8 @@ def test_the_embedded_data_is_the_scene(scene):
 
 
 def test_a_scene_beyond_the_limits_writes_nothing(scene, tmp_path):
-    with pytest.raises(DataError, match=r"voxels to draw exceed the viewer's limit of 100 .*--max-voxels"):
-        write_viewer(scene, tmp_path / "v.html", max_voxels=100)
+    with pytest.raises(DataError, match=r"voxel faces to draw exceed the viewer's limit of 100 .*--max-faces"):
+        write_viewer(scene, tmp_path / "v.html", max_faces=100)
     with pytest.raises(DataError, match=r"40 Gaussians exceed the viewer's limit of 10"):
         write_viewer(scene, tmp_path / "v.html", max_gaussians=10)
     assert not list(tmp_path.iterdir())

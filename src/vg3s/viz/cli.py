@@ -11,9 +11,9 @@ from pathlib import Path
 
 from vg3s.errors import DataError
 from vg3s.viz.scene import SCENE_SUFFIX, Scene
-from vg3s.viz.viewer import MAX_GAUSSIANS, MAX_VOXELS, write_viewer
+from vg3s.viz.viewer import MAX_FACES, MAX_GAUSSIANS, write_viewer
 
-__all__ = ["main", "view"]
+__all__ = ["main", "view", "screenshot"]
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -22,15 +22,33 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("run_dir", type=Path, help="a task=predict run directory")
     p.add_argument("--sample", help="only this sample (its token, as in predictions/<token>.npy)")
     p.add_argument("--out", type=Path, help="output file (with --sample; default RUN_DIR/viewer/<token>.html)")
-    p.add_argument("--max-voxels", type=int, default=MAX_VOXELS,
-                   help="most voxels one page draws (default: %(default)s)")
+    p.add_argument("--max-faces", type=int, default=MAX_FACES,
+                   help="most voxel faces one page draws (default: %(default)s)")
     p.add_argument("--max-gaussians", type=int, default=MAX_GAUSSIANS,
                    help="most Gaussians one page draws (default: %(default)s)")
+    p.add_argument("--screenshot", type=Path, help="also save a PNG of the page (one sample; side by side, with the "
+                   "Gaussians), drawn by headless Chromium (needs chromium and websocket-client)")
     return p
 
 
+def screenshot(page: str | Path, png: str | Path, size: tuple[int, int] = (1600, 900)) -> Path:
+    """A PNG of viewer ``page`` as headless Chromium draws it: side by side, Gaussians shown."""
+    from vg3s.fileio import atomic_write_bytes
+    from vg3s.viz.browser import Chromium
+
+    with Chromium(*size, timeout=300) as browser:
+        browser.open(page, "window.vg3sViewer && window.vg3sViewer.ready")
+        browser.evaluate("document.querySelector('input[value=both]').click(); "
+                         "document.getElementById('show-gaussians').click()")
+        image = browser.screenshot()
+        if browser.errors:
+            raise DataError(f"{page}: the page reported errors: {'; '.join(browser.errors)}")
+    atomic_write_bytes(png, image)
+    return Path(png)
+
+
 def view(run_dir: str | Path, sample: str | None = None, out: str | Path | None = None,
-         max_voxels: int = MAX_VOXELS, max_gaussians: int = MAX_GAUSSIANS) -> list[Path]:
+         max_faces: int = MAX_FACES, max_gaussians: int = MAX_GAUSSIANS) -> list[Path]:
     """Write the viewer of each predicted sample of ``run_dir`` (only ``sample`` when given); returns the paths.
 
     A sample beyond the viewer's limits gets no page; the others do, then a :class:`DataError` names it.
@@ -56,7 +74,7 @@ def view(run_dir: str | Path, sample: str | None = None, out: str | Path | None 
     for token, bundle in bundles.items():
         path = Path(out) if out is not None else run_dir / "viewer" / f"{token}.html"
         try:  # each page is written whole or not at all; a sample beyond the limits does not stop the others
-            written.append(write_viewer(Scene.load(bundle), path, max_voxels=max_voxels, max_gaussians=max_gaussians))
+            written.append(write_viewer(Scene.load(bundle), path, max_faces=max_faces, max_gaussians=max_gaussians))
         except DataError as e:
             problems.append(str(e))
     if problems:
@@ -67,6 +85,11 @@ def view(run_dir: str | Path, sample: str | None = None, out: str | Path | None 
 
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
-    for path in view(args.run_dir, args.sample, args.out, args.max_voxels, args.max_gaussians):
+    pages = view(args.run_dir, args.sample, args.out, args.max_faces, args.max_gaussians)
+    if args.screenshot is not None and len(pages) != 1:
+        raise DataError(f"--screenshot draws one page but {args.run_dir} has {len(pages)} samples: add --sample ID")
+    for path in pages:
         print(path)
+    if args.screenshot is not None:
+        print(screenshot(pages[0], args.screenshot))
     return 0

@@ -12,7 +12,7 @@ import numpy as np
 from vg3s.data.labels import LabelSpec
 from vg3s.interfaces import VoxelGrid
 
-__all__ = ["DIRECTIONS", "drawn_mask", "exposed_faces", "face_corners", "voxel_faces", "visible_voxels"]
+__all__ = ["DIRECTIONS", "drawn_mask", "exposed_faces", "face_corners", "voxel_faces", "class_faces"]
 
 #: the six face directions ``(axis, sign)``: -x, +x, -y, +y, -z, +z
 DIRECTIONS: tuple[tuple[int, int], ...] = ((0, -1), (0, 1), (1, -1), (1, 1), (2, -1), (2, 1))
@@ -73,16 +73,23 @@ def voxel_faces(labels: np.ndarray, spec: LabelSpec, grid: VoxelGrid) -> tuple[n
     return np.concatenate(corners), np.concatenate(face_labels)
 
 
-def visible_voxels(labels: np.ndarray, spec: LabelSpec) -> dict[int, np.ndarray]:
-    """``{label: int64 [n] flat indices (C order of [X, Y, Z])}`` of the drawn voxels that can show.
+def class_faces(labels: np.ndarray, spec: LabelSpec) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per drawn class, the faces of its voxels that another class or free space borders.
 
-    A voxel is left out only when all six neighbours hold its own class: then it stays hidden whichever
-    classes the viewer's legend switches off (a voxel enclosed by other classes shows once they are hidden).
+    Returns:
+        ``{label: (flat indices int64 [n] (C order of [X, Y, Z]), masks uint8 [n])}``: bit ``d`` of a voxel's mask
+        is set when its face towards :data:`DIRECTIONS` ``[d]`` shows; voxels without such a face are left out.
+        Only faces between voxels of one class are dropped, so the viewer can hide a class (its legend toggle)
+        without opening holes in the others.
     """
     drawn = drawn_mask(labels, spec)
-    enclosed = drawn.copy()
-    for a, s in DIRECTIONS:
-        enclosed &= _neighbour(labels, a, s, spec.empty_label) == labels
-    flat = labels.reshape(-1)
-    keep = np.flatnonzero((drawn & ~enclosed).reshape(-1))
-    return {int(c): keep[flat[keep] == c] for c in np.unique(flat[keep])}
+    masks = np.zeros(labels.shape, dtype=np.uint8)
+    for d, (a, s) in enumerate(DIRECTIONS):
+        masks[drawn & (_neighbour(labels, a, s, spec.empty_label) != labels)] |= np.uint8(1 << d)
+    flat, bits = labels.reshape(-1), masks.reshape(-1)
+    keep = np.flatnonzero(bits)
+    out = {}
+    for c in np.unique(flat[keep]):
+        sel = keep[flat[keep] == c]
+        out[int(c)] = (sel, bits[sel])
+    return out

@@ -54,7 +54,7 @@
 
   // ---------------------------------------------------------------- three.js scene
   const canvas = document.getElementById('view');
-  const renderer = new THREE.WebGLRenderer({ canvas, antialias: true });
+  const renderer = new THREE.WebGLRenderer({ canvas, antialias: false });
   renderer.setPixelRatio(window.devicePixelRatio);
   renderer.setClearColor(0x15171c);
   const scene = new THREE.Scene();
@@ -68,21 +68,40 @@
   const materials = {};
   for (const c of data.classes) materials[c.id] = new THREE.MeshLambertMaterial({ color: c.color });
 
-  const box = new THREE.BoxGeometry(vs, vs, vs);
+  // voxels: per class, the faces that show (bit d of a voxel's mask: the quad data.faces[d]) as one merged mesh
   function voxelGroup(sets) {
     const group = new THREE.Group();
-    const m = new THREE.Matrix4();
-    for (const [label, b64] of Object.entries(sets)) {
-      const idx = decode(b64, Uint32Array);  // flat indices, C order of [X, Y, Z]
-      const mesh = new THREE.InstancedMesh(box, materials[label], idx.length);
+    for (const [label, set] of Object.entries(sets)) {
+      const idx = decode(set.index, Uint32Array);  // flat indices, C order of [X, Y, Z]
+      const mask = decode(set.mask, Uint8Array);
+      let faces = 0;
+      for (let n = 0; n < mask.length; n++) for (let d = 0; d < 6; d++) faces += (mask[n] >> d) & 1;
+      const pos = new Float32Array(12 * faces), nor = new Float32Array(12 * faces);
+      const tri = new Uint32Array(6 * faces);
+      let f = 0;
       for (let n = 0; n < idx.length; n++) {
-        const f = idx[n];
-        const k = f % Z, j = Math.floor(f / Z) % Y, i = Math.floor(f / (Y * Z));
-        m.makeTranslation(lower[0] + (i + 0.5) * vs, lower[1] + (j + 0.5) * vs, lower[2] + (k + 0.5) * vs);
-        mesh.setMatrixAt(n, m);
+        const v = idx[n];
+        const cell = [Math.floor(v / (Y * Z)), Math.floor(v / Z) % Y, v % Z];
+        for (let d = 0; d < 6; d++) {
+          if (!((mask[n] >> d) & 1)) continue;
+          const face = data.faces[d];
+          for (let c = 0; c < 4; c++) {
+            for (let a = 0; a < 3; a++) {
+              pos[12 * f + 3 * c + a] = lower[a] + (cell[a] + face.corners[c][a]) * vs;
+              nor[12 * f + 3 * c + a] = face.normal[a];
+            }
+          }
+          tri.set([4 * f, 4 * f + 1, 4 * f + 2, 4 * f, 4 * f + 2, 4 * f + 3], 6 * f);
+          f++;
+        }
       }
-      mesh.computeBoundingSphere();
+      const geometry = new THREE.BufferGeometry();
+      geometry.setAttribute('position', new THREE.BufferAttribute(pos, 3));
+      geometry.setAttribute('normal', new THREE.BufferAttribute(nor, 3));
+      geometry.setIndex(new THREE.BufferAttribute(tri, 1));
+      const mesh = new THREE.Mesh(geometry, materials[label]);
       mesh.userData.label = Number(label);
+      mesh.userData.faces = faces;
       group.add(mesh);
     }
     return group;
@@ -224,7 +243,7 @@
   window.vg3sViewer = {
     ready: true,
     frames: () => frames,
-    instances: () => [predVoxels, gtVoxels].reduce((n, g) => n + g.children.reduce((m, c) => m + c.count, 0), 0),
+    faces: () => [predVoxels, gtVoxels].reduce((n, g) => n + g.children.reduce((m, c) => m + c.userData.faces, 0), 0),
     spin(seconds) {
       return new Promise((resolve) => {
         const t0 = performance.now(), f0 = frames;
