@@ -65,7 +65,7 @@ def test_cpp_kernel_passes_gradcheck() -> None:
     vox = _random_sites(25, (4, 4, 3), seed=2)
     rules = build_rulebook(vox, 3)
     x = torch.randn(vox.num_sites, 3, dtype=torch.float64, requires_grad=True)
-    kern = torch.randn(27, 3, 5, dtype=torch.float64, requires_grad=True)  # [k^3, C_in, C_out]
+    kern = torch.randn(5, 3, 27, dtype=torch.float64, requires_grad=True)  # [C_out, C_in, k^3]
     bias = torch.randn(5, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(
         lambda x, k, b: _submconv_op(x, k, b, rules.start, rules.out_rows, rules.in_rows, "cpp"), (x, kern, bias))

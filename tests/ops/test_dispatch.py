@@ -148,6 +148,6 @@ def test_the_cpp_implementations_refuse_tensors_they_would_misread() -> None:
         splat._forward_op(*f32, bounds.long(), [2, 2, 2], [0.0, 0.0, 0.0], 0.5, "cpp")
     rb = (torch.zeros(28, dtype=torch.int64), torch.zeros(0, dtype=torch.int64), torch.zeros(0, dtype=torch.int32))
     with pytest.raises(ContractError, match="submconv: in_rows must be a int64 CPU tensor, got int32"):
-        spconv._submconv_op(torch.rand(3, 2), torch.rand(27, 2, 4), torch.rand(4), *rb, "cpp")
+        spconv._submconv_op(torch.rand(3, 2), torch.rand(4, 2, 27), torch.rand(4), *rb, "cpp")
     with pytest.raises(ContractError, match="counts must be a int64 CPU tensor, got int32"):
         fps._fps_op(torch.rand(1, 5, 3), torch.tensor([5], dtype=torch.int32), 2, "cpp")

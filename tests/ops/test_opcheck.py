@@ -73,11 +73,11 @@ def test_submconv_ops() -> None:
     vox = voxelize(torch.rand(1, 30, 3, generator=g) * 5, (0.0, 0.0, 0.0), 1.0, (5, 5, 5))
     rules = build_rulebook(vox, 3)
     x = torch.randn(vox.num_sites, 4, generator=g)
-    kernels = torch.randn(27, 4, 6, generator=g)
+    weight = torch.randn(6, 4, 27, generator=g)  # [C_out, C_in, k^3]
     rb = (rules.start, rules.out_rows, rules.in_rows)
-    torch.library.opcheck(spconv._submconv_op, (x.requires_grad_(), kernels.requires_grad_(),
+    torch.library.opcheck(spconv._submconv_op, (x.requires_grad_(), weight.requires_grad_(),
                                                 torch.randn(6).requires_grad_(), *rb, "cpp"))
-    torch.library.opcheck(spconv._submconv_backward_op, (x.detach(), kernels.detach(), *rb,
+    torch.library.opcheck(spconv._submconv_backward_op, (x.detach(), weight.detach(), *rb,
                                                          torch.randn(vox.num_sites, 6), "cpp"))
 
 

@@ -158,6 +158,17 @@ def aggregate(levels: list[Tensor], pairs: Pairs, weights: Tensor, num_gaussians
     return out.view(b, num_gaussians, d)
 
 
+def _rows_by_point(x: Tensor, row: Tensor, levels: int, points: int, groups: int, point: Tensor) -> Tensor:
+    """``x [..., L * P * G]`` (``weights_fc``'s (level, point, group) order) read at flat row ``row [n]`` and
+    key point ``point [n]`` -> ``[n, L, G]``.
+
+    One ``index_select`` over a (row, point)-major copy: the same values as advanced indexing
+    ``x[..., :, p]``, whose backward (an accumulating ``index_put_``) cost ~10x more at the demo size.
+    """
+    by_point = x.reshape(-1, levels, points, groups).transpose(1, 2).reshape(-1, levels * groups)
+    return by_point.index_select(0, row * points + point).view(-1, levels, groups)
+
+
 class DeformableAggregation(nn.Module):
     """Deformable feature aggregation of one block: ``feature [B, A, D] -> [B, A, D]`` (no residual).
 
@@ -189,11 +200,12 @@ class DeformableAggregation(nn.Module):
         """
         b, a = feature.shape[:2]
         s = lidar2img.shape[1]
-        shape = (self.num_levels, self.num_points, self.num_groups)
+        lv, pt, gr = self.num_levels, self.num_points, self.num_groups
         cam = self.camera_encoder(lidar2img[:, :, :3].reshape(b, s, 12))  # [B, S, D]
-        per_anchor = self.weights_fc(feature + anchor_embed).float().view(b, a, *shape)
-        per_cam = F.linear(cam, self.weights_fc.weight).float().view(b, s, *shape)
-        return per_anchor[pairs.b, pairs.a, :, pairs.p] + per_cam[pairs.b, pairs.s, :, pairs.p]
+        per_anchor = self.weights_fc(feature + anchor_embed).float()
+        per_cam = F.linear(cam, self.weights_fc.weight).float()
+        return (_rows_by_point(per_anchor, pairs.gaussian(a), lv, pt, gr, pairs.p)
+                + _rows_by_point(per_cam, pairs.b * s + pairs.s, lv, pt, gr, pairs.p))
 
     def forward(self, feature: Tensor, anchor_embed: Tensor, means: Tensor, scales: Tensor, rotations: Tensor,
                 levels: list[Tensor], lidar2img: Tensor, image_size: tuple[int, int]) -> Tensor:

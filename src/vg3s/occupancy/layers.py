@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from vg3s.ops.dropout import Dropout
 
-from .anchors import OPA, ROT, SCALE, SEM, XYZ
+from .anchors import OPA, ROT, SCALE, XYZ
 
 __all__ = ["linear_relu_ln", "AnchorEncoder", "AsymmetricFFN"]
 
@@ -37,8 +39,23 @@ class AnchorEncoder(nn.Module):
         self.output = linear_relu_ln(dim, 1, 2)
 
     def forward(self, anchor: Tensor) -> Tensor:
-        embed = sum(mlp(anchor[..., s]) for mlp, s in zip(self.parts, (XYZ, SCALE, ROT, OPA, SEM)))
-        return self.output(embed)
+        """``[B, J, 11 + C] -> [B, J, D]``: the five part MLPs batched (same values as running each on its slice
+        and summing; one block-diagonal first layer and one batched second layer instead of ten small linears)."""
+        # the parts read consecutive slices (xyz, scale, rotation, opacity, semantics) in anchor order, so their
+        # first linears are one block-diagonal matrix; each part: Linear, ReLU, LN, Linear, ReLU, LN
+        first = [mlp[0] for mlp in self.parts]
+        second = [mlp[3] for mlp in self.parts]
+        x = F.linear(anchor, torch.block_diag(*(lin.weight for lin in first)), torch.cat([lin.bias for lin in first]))
+        x = self._part_norm(torch.relu(x).unflatten(-1, (len(first), -1)), 2)  # [B, J, 5, D]
+        w2 = torch.stack([lin.weight for lin in second])  # [5, D, D]
+        x = torch.einsum("bjpi,poi->bjpo", x, w2) + torch.stack([lin.bias for lin in second])
+        return self.output(self._part_norm(torch.relu(x), 5).sum(-2))
+
+    def _part_norm(self, x: Tensor, index: int) -> Tensor:
+        """Each part's LayerNorm ``self.parts[p][index]`` on ``x [..., 5, D]``."""
+        norms = [mlp[index] for mlp in self.parts]
+        x = F.layer_norm(x, x.shape[-1:], eps=norms[0].eps)
+        return x * torch.stack([n.weight for n in norms]) + torch.stack([n.bias for n in norms])
 
 
 class AsymmetricFFN(nn.Module):

@@ -39,7 +39,8 @@ from vg3s.ops.fps import farthest_point_sampling
 from .anchors import AnchorSpace, default_properties, random_anchors
 from .configs import DecoderConfig
 
-__all__ = ["ray_basis", "pixel_rays", "inverse_cdf_sample", "pixel_distribution_target", "pixel_distribution_loss",
+__all__ = ["ray_basis", "pixel_rays", "inverse_cdf_sample", "pixel_distribution_target", "binary_cross_entropy",
+           "pixel_distribution_loss",
            "DepthHead", "GaussianLifter"]
 
 
@@ -105,16 +106,33 @@ def pixel_distribution_target(occupancy: Tensor, lidar2img: Tensor, grid: VoxelG
     (a class of ``labels``: neither empty nor the ignored label, e.g. SurroundOcc's noise 0) inside the grid; the
     last bin is true when no bin is.
     """
-    pts = pixel_rays(lidar2img, image_size, feat_size, depths)  # [B, S, h, w, K, 3]
-    inside = _inside(pts, grid.pc_range)
-    dims = torch.tensor(grid.shape, device=pts.device)
-    # truncation then clamp, as the reference's ``.to(torch.int)`` (only in-range points are kept anyway)
-    idx = ((pts - pts.new_tensor(grid.lower)) / grid.voxel_size).long().clamp(min=0).minimum(dims - 1)
+    dirs, origin = ray_basis(lidar2img, image_size, feat_size)  # [B, S, h, w, 3], [B, S, 1, 1, 3]
+    # one axis at a time ([B, S, h, w, K] each, the values of pixel_rays): a [..., K, 3] tensor and its
+    # 4-index gather cost ~3x more at the demo size; flat voxel index ((b X + x) Y + y) Z + z, one gather
+    inside, flat = None, None
+    for axis in range(3):
+        p = dirs[..., axis, None] * depths + origin[..., axis, None]
+        ok = (p >= grid.pc_range[axis]) & (p < grid.pc_range[axis + 3])
+        # truncation then clamp, as the reference's ``.to(torch.int)`` (only in-range points are kept anyway)
+        i = ((p - grid.lower[axis]) / grid.voxel_size).long().clamp_(0, grid.shape[axis] - 1)
+        inside = ok if inside is None else inside & ok
+        flat = i if flat is None else flat.mul_(grid.shape[axis]).add_(i)
     b = occupancy.shape[0]
-    batch = torch.arange(b, device=pts.device).view(b, 1, 1, 1, 1).expand(idx.shape[:-1])
-    values = occupancy[batch, idx[..., 0], idx[..., 1], idx[..., 2]]
+    flat += torch.arange(b, device=flat.device).view(b, 1, 1, 1, 1) * math.prod(grid.shape)
+    values = occupancy.reshape(-1)[flat]
     hit = (values < labels.empty_label) & (values != labels.ignore_label) & inside
     return torch.cat([hit, ~hit.any(-1, keepdim=True)], dim=-1)
+
+
+def binary_cross_entropy(probs: Tensor, target: Tensor) -> Tensor:
+    """``F.binary_cross_entropy(probs, target.float())`` for a boolean ``target``, mean over all entries.
+
+    With ``t`` in ``{0, 1}`` torch's ``-(t log p + (1 - t) log(1 - p))`` (each log clamped at -100) is
+    ``-max(log q, -100)`` with ``q = p`` where ``t`` else ``1 - p``: the same values through vectorised ops,
+    where torch's CPU kernel took ~60 ns per entry (a quarter of the demo's loss).
+    """
+    q = torch.where(target, probs, 1.0 - probs)
+    return -torch.log(q).clamp(min=-100.0).mean()
 
 
 def pixel_distribution_loss(depth_logits: Tensor, occupancy: Tensor, lidar2img: Tensor, grid: VoxelGrid,
@@ -135,8 +153,7 @@ def pixel_distribution_loss(depth_logits: Tensor, occupancy: Tensor, lidar2img: 
     depths = torch.linspace(float(depth_range[0]), float(depth_range[1]), k1 - 1, device=depth_logits.device)
     with torch.no_grad():
         target = pixel_distribution_target(occupancy, lidar2img.float(), grid, image_size, (h, w), depths, labels)
-    probs = depth_logits.float().softmax(-1)
-    return F.binary_cross_entropy(probs, target.float())
+    return binary_cross_entropy(depth_logits.float().softmax(-1), target)
 
 
 class DepthHead(nn.Module):

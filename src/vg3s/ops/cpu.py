@@ -52,11 +52,13 @@ _STATE = KernelState()
 
 
 def _compile_flags() -> list[str]:
-    flags = ["-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-march=native",
+    # VG3S_CPU_MARCH: another target than the host (e.g. x86-64-v3 for valgrind, which has no AVX-512)
+    march = os.environ.get("VG3S_CPU_MARCH", "native")
+    flags = ["-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", f"-march={march}",
              # lets GCC vectorise the float->int step of the exp; unlike -ffast-math it leaves the
              # process's denormal handling alone
              "-fno-trapping-math", "-fno-math-errno", "-fopenmp-simd"]
-    if platform.machine().lower() in ("x86_64", "amd64"):
+    if platform.machine().lower() in ("x86_64", "amd64") and march == "native":
         flags.append("-mprefer-vector-width=512")
     return flags
 
@@ -115,6 +117,7 @@ def _declare(lib: ctypes.CDLL) -> None:
         getattr(lib, f"vg3s_deform_backward_{suffix}").argtypes = deform_head + [ptr] * 10 + [i32]
         getattr(lib, f"vg3s_spconv_apply_{suffix}").argtypes = [i64, i32, i32, i32] + [ptr] * 6 + [i32]
         getattr(lib, f"vg3s_spconv_weight_grad_{suffix}").argtypes = [i32, i32, i32] + [ptr] * 6 + [i32]
+        getattr(lib, f"vg3s_spconv_pack_{suffix}").argtypes = [i32, i32, i32, i32, ptr, ptr]
     for suffix in ("f32", "f64", "bf16"):
         getattr(lib, f"vg3s_dropout_{suffix}").argtypes = [ptr, ptr, i64, ctypes.c_uint64, ctypes.c_uint32, f64, i32]
     lib.vg3s_fps.argtypes = [i64, i64, i64, ptr, ptr, ptr, i32]

@@ -37,66 +37,94 @@ def _cpp_apply(x: Tensor, kernels: Tensor, out: Tensor, start: Tensor, out_rows:
         kernels.data_ptr(), out.data_ptr(), torch.get_num_threads())
 
 
+#: :func:`_cpp_pack` modes: conv weight -> ``W[k]`` ``[K, C_in, C_out]``; conv weight -> ``W[K - 1 - k]^T``
+#: ``[K, C_out, C_in]``; ``[K, C_in, C_out]`` weight gradient -> the conv layout ``[C_out, C_in, K]``
+PACK_KERNELS, PACK_FLIPPED, UNPACK_GRAD = 0, 1, 2
+
+
+def _cpp_pack(w: Tensor, mode: int, cout: int, cin: int) -> Tensor:
+    """The weight (or its gradient) in another layout, by the C++ tiled copy (see the constants above)."""
+    cpu.require("submconv", w.dtype, weight=w)
+    w = w.contiguous()
+    k = w.numel() // (cout * cin)
+    shape = {PACK_KERNELS: (k, cin, cout), PACK_FLIPPED: (k, cout, cin), UNPACK_GRAD: (cout, cin, k)}[mode]
+    out = w.new_empty(shape)
+    getattr(cpu.load_library(), f"vg3s_spconv_pack_{cpu.dtype_suffix(w)}")(cout, cin, k, mode, w.data_ptr(),
+                                                                             out.data_ptr())
+    return out
+
+
+def _per_offset(weight: Tensor) -> Tensor:
+    """``[C_out, C_in, K]`` conv-layout weight -> ``[K, C_in, C_out]`` per-offset matrices (torch; any device)."""
+    return weight.permute(2, 1, 0).contiguous()
+
+
 @torch.library.custom_op("vg3s::submconv", mutates_args=(), device_types="cpu")
-def _submconv_op(x: Tensor, kernels: Tensor, bias: Tensor, start: Tensor, out_rows: Tensor, in_rows: Tensor,
+def _submconv_op(x: Tensor, weight: Tensor, bias: Tensor, start: Tensor, out_rows: Tensor, in_rows: Tensor,
                  impl: str) -> Tensor:
-    """``x [N, C_in]``, ``kernels [K, C_in, C_out]``, ``bias [C_out]``, rulebook ``start [K + 1]``,
-    ``out_rows / in_rows [M]`` int64 -> ``[N, C_out]``. CPU: the C++ kernel (``impl="triton"``: Triton under
-    the interpreter, for tests)."""
+    """``x [N, C_in]``, ``weight [C_out, C_in, K]`` (``nn.Conv3d``'s layout, kernel flattened), ``bias [C_out]``,
+    rulebook ``start [K + 1]``, ``out_rows / in_rows [M]`` int64 -> ``[N, C_out]``. CPU: the C++ kernel
+    (``impl="triton"``: Triton under the interpreter, for tests)."""
     if impl == "triton":
-        return triton_module("spconv").forward(x, kernels, bias, start, out_rows, in_rows)
-    out = bias.to(x.dtype).expand(x.shape[0], kernels.shape[2]).contiguous()
-    _cpp_apply(x.contiguous(), kernels.contiguous(), out, start.contiguous(), out_rows.contiguous(),
-               in_rows.contiguous())
+        return triton_module("spconv").forward(x, _per_offset(weight), bias, start, out_rows, in_rows)
+    cout, cin = weight.shape[:2]
+    out = bias.to(x.dtype).expand(x.shape[0], cout).contiguous()
+    _cpp_apply(x.contiguous(), _cpp_pack(weight, PACK_KERNELS, cout, cin), out, start.contiguous(),
+               out_rows.contiguous(), in_rows.contiguous())
     return out
 
 
 @_submconv_op.register_kernel("cuda")
-def _submconv_cuda(x: Tensor, kernels: Tensor, bias: Tensor, start: Tensor, out_rows: Tensor, in_rows: Tensor,
+def _submconv_cuda(x: Tensor, weight: Tensor, bias: Tensor, start: Tensor, out_rows: Tensor, in_rows: Tensor,
                    impl: str) -> Tensor:
-    return triton_module("spconv").forward(x, kernels, bias, start, out_rows, in_rows)
+    return triton_module("spconv").forward(x, _per_offset(weight), bias, start, out_rows, in_rows)
 
 
 @_submconv_op.register_fake
-def _submconv_fake(x: Tensor, kernels: Tensor, bias: Tensor, start: Tensor, out_rows: Tensor, in_rows: Tensor,
+def _submconv_fake(x: Tensor, weight: Tensor, bias: Tensor, start: Tensor, out_rows: Tensor, in_rows: Tensor,
                    impl: str) -> Tensor:
-    return x.new_empty(x.shape[0], kernels.shape[2])
+    return x.new_empty(x.shape[0], weight.shape[0])
+
+
+def _triton_backward(x: Tensor, weight: Tensor, start: Tensor, out_rows: Tensor, in_rows: Tensor,
+                     grad_out: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    g_x, g_k, g_b = triton_module("spconv").backward(x, _per_offset(weight), start, out_rows, in_rows, grad_out)
+    return g_x, g_k.permute(2, 1, 0).contiguous(), g_b
 
 
 @torch.library.custom_op("vg3s::submconv_backward", mutates_args=(), device_types="cpu")
-def _submconv_backward_op(x: Tensor, kernels: Tensor, start: Tensor, out_rows: Tensor, in_rows: Tensor,
+def _submconv_backward_op(x: Tensor, weight: Tensor, start: Tensor, out_rows: Tensor, in_rows: Tensor,
                           grad_out: Tensor, impl: str) -> tuple[Tensor, Tensor, Tensor]:
-    """Gradients of :func:`_submconv_op`: ``(g_x [N, C_in], g_kernels [K, C_in, C_out], g_bias [C_out])``."""
+    """Gradients of :func:`_submconv_op`: ``(g_x [N, C_in], g_weight [C_out, C_in, K], g_bias [C_out])``."""
     if impl == "triton":
-        return triton_module("spconv").backward(x, kernels, start, out_rows, in_rows, grad_out)
+        return _triton_backward(x, weight, start, out_rows, in_rows, grad_out)
     x, start, out_rows, in_rows = x.contiguous(), start.contiguous(), out_rows.contiguous(), in_rows.contiguous()
     go = grad_out.to(x.dtype).contiguous()
-    flipped = kernels.flip(0).transpose(1, 2).contiguous()  # [K, C_out, C_in]: W[K - 1 - k]^T
+    cout, cin, k = weight.shape
     g_x = torch.zeros_like(x)
-    _cpp_apply(go, flipped, g_x, start, out_rows, in_rows)
-    k, cin, cout = kernels.shape
-    g_k = kernels.new_empty(kernels.shape)
+    _cpp_apply(go, _cpp_pack(weight, PACK_FLIPPED, cout, cin), g_x, start, out_rows, in_rows)
+    g_k = weight.new_empty(k, cin, cout)
     getattr(cpu.load_library(), f"vg3s_spconv_weight_grad_{cpu.dtype_suffix(x)}")(
         cin, cout, k, start.data_ptr(), out_rows.data_ptr(), in_rows.data_ptr(), x.data_ptr(), go.data_ptr(),
         g_k.data_ptr(), torch.get_num_threads())
-    return g_x, g_k, go.sum(0)
+    return g_x, _cpp_pack(g_k, UNPACK_GRAD, cout, cin), go.sum(0)
 
 
 @_submconv_backward_op.register_kernel("cuda")
-def _submconv_backward_cuda(x: Tensor, kernels: Tensor, start: Tensor, out_rows: Tensor, in_rows: Tensor,
+def _submconv_backward_cuda(x: Tensor, weight: Tensor, start: Tensor, out_rows: Tensor, in_rows: Tensor,
                             grad_out: Tensor, impl: str) -> tuple[Tensor, Tensor, Tensor]:
-    return triton_module("spconv").backward(x, kernels, start, out_rows, in_rows, grad_out)
+    return _triton_backward(x, weight, start, out_rows, in_rows, grad_out)
 
 
 @_submconv_backward_op.register_fake
-def _submconv_backward_fake(x: Tensor, kernels: Tensor, start: Tensor, out_rows: Tensor, in_rows: Tensor,
+def _submconv_backward_fake(x: Tensor, weight: Tensor, start: Tensor, out_rows: Tensor, in_rows: Tensor,
                             grad_out: Tensor, impl: str) -> tuple[Tensor, Tensor, Tensor]:
-    return x.new_empty(x.shape), kernels.new_empty(kernels.shape), x.new_empty(kernels.shape[2])
+    return x.new_empty(x.shape), weight.new_empty(weight.shape), x.new_empty(weight.shape[0])
 
 
 def _submconv_setup(ctx, inputs: tuple, output: Tensor) -> None:
-    x, kernels, _, start, out_rows, in_rows, ctx.impl = inputs
-    ctx.save_for_backward(x, kernels, start, out_rows, in_rows)
+    x, weight, _, start, out_rows, in_rows, ctx.impl = inputs
+    ctx.save_for_backward(x, weight, start, out_rows, in_rows)
 
 
 def _submconv_backward(ctx, grad: Tensor):
@@ -117,9 +145,9 @@ def submconv(x: Tensor, weight: Tensor, bias: Tensor, start: Tensor, out_rows: T
         out_rows, in_rows: ``[M]`` int64 pairs, grouped by offset (see the module docstring).
     """
     impl = resolve("submconv", x.device, x.dtype, CPP_DTYPES, TRITON_DTYPES)
-    kernels = weight.flatten(2).permute(2, 1, 0).contiguous()  # [k^3, C_in, C_out]
-    if impl != "torch":
-        return _submconv_op(x.contiguous(), kernels, bias, start, out_rows, in_rows, impl)
+    if impl != "torch":  # the conv layout as it is (a view): each kernel packs it as it needs
+        return _submconv_op(x.contiguous(), weight.flatten(2), bias, start, out_rows, in_rows, impl)
+    kernels = _per_offset(weight.flatten(2))  # [k^3, C_in, C_out]
     # unbind (not kernels[o]) so the backward stacks the k^3 kernel grads in one op
     gathered = x[in_rows].split(start.diff().tolist())
     parts = [xs @ w for xs, w in zip(gathered, kernels.unbind(0)) if xs.shape[0] > 0]

@@ -18,6 +18,11 @@
 // accumulates G in 4 x (kTileVectors vectors) register tiles over chunks of 128 pairs (the previous layout, four rank-1
 // updates streamed through each 64 KB G[k], was bound by moving G through L2: 2x slower). `apply` keeps its
 // rows in a local buffer of compile-time width when C_out is 64 or 128 (registers), else in place.
+//
+//   pack:         the weight between nn.Conv3d's layout [C_out, C_in, K] and the kernels' per-offset layouts
+//                 (W[k] as [C_in, C_out], W[K - 1 - k]^T as [C_out, C_in]) and back for the weight gradient.
+//                 A strided 2-D copy in 16 x 16 tiles: the same permutation through torch's generic copy walked
+//                 the source at a stride of K * C_in floats and cost ~10x more at the demo's 64 x 64 x 125.
 
 #include <algorithm>
 #include <cstdint>
@@ -205,6 +210,33 @@ void weight_grad(int cin, int cout, int K, const int64_t* start, const int64_t* 
   });
 }
 
+// dst[c * dst_c + r * dst_r] = src[r * src_r + c * src_c] for r < R, c < C, in 16 x 16 tiles (strides may be negative)
+template <typename T>
+void copy_2d(const T* src, int64_t src_r, int64_t src_c, T* dst, int64_t dst_r, int64_t dst_c, int64_t R, int64_t C) {
+  constexpr int64_t kTile = 16;
+  for (int64_t r0 = 0; r0 < R; r0 += kTile)
+    for (int64_t c0 = 0; c0 < C; c0 += kTile) {
+      const int64_t r1 = std::min(R, r0 + kTile), c1 = std::min(C, c0 + kTile);
+      for (int64_t r = r0; r < r1; ++r)
+        for (int64_t c = c0; c < c1; ++c) dst[c * dst_c + r * dst_r] = src[r * src_r + c * src_c];
+    }
+}
+
+// mode 0: dst[k][i][o] = w[o][i][k]; mode 1: dst[k][o][i] = w[o][i][K - 1 - k]; mode 2: dst[o][i][k] = w[k][i][o]
+// (w, dst as named; cout, cin, K the conv's sizes in every mode)
+template <typename T>
+void pack(int cout, int cin, int K, int mode, const T* w, T* dst) {
+  const int64_t O = cout, I = cin, KK = K;
+  if (mode == 0) {
+    for (int64_t i = 0; i < I; ++i) copy_2d(w + i * KK, I * KK, 1, dst + i * O, 1, I * O, O, KK);
+  } else if (mode == 1) {
+    // rows i of w[o] (stride K), columns k read backwards from K - 1
+    for (int64_t o = 0; o < O; ++o) copy_2d(w + o * I * KK + (KK - 1), KK, -1, dst + o * I, 1, O * I, I, KK);
+  } else {
+    for (int64_t i = 0; i < I; ++i) copy_2d(w + i * O, 1, I * O, dst + i * KK, I * KK, 1, O, KK);
+  }
+}
+
 }  // namespace
 
 extern "C" {
@@ -219,6 +251,9 @@ extern "C" {
                                         const int64_t* in_rows, const T* x, const T* grad_out, T* grad_w,      \
                                         int nthreads) {                                                        \
     weight_grad<T>(cin, cout, K, start, out_rows, in_rows, x, grad_out, grad_w, nthreads);                     \
+  }                                                                                                            \
+  void vg3s_spconv_pack_##SUFFIX(int cout, int cin, int K, int mode, const T* w, T* dst) {                     \
+    pack<T>(cout, cin, K, mode, w, dst);                                                                       \
   }
 
 VG3S_DEFINE(f32, float)
