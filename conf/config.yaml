@@ -21,3 +21,8 @@ hydra:
   job:
     name: vg3s         # Hydra's log file is <run dir>/vg3s.log
     chdir: false
+  # every multirun ends with its report (SWEEP_DIR/table.md, .csv, .png): a preset's sweep as its paper table, any
+  # other sweep with one row per combination of the overrides that differ between its jobs (seeds aggregated)
+  callbacks:
+    report:
+      _target_: vg3s.report.callback.ReportCallback

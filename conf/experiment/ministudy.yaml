@@ -18,6 +18,3 @@ hydra:
     params:
       pipeline: gaussianformer2,vggt_random_hgfa,dinov2_hgfa,vggt_hgfa
       seed: 0,1,2
-  callbacks:
-    report:
-      _target_: vg3s.report.callback.ReportCallback

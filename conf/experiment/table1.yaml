@@ -7,7 +7,3 @@ defaults:
 report:
   table: table1
   row: dvgt
-hydra:
-  callbacks:
-    report:
-      _target_: vg3s.report.callback.ReportCallback

@@ -1,6 +1,7 @@
 # @package _global_
 # Table 2: generalization across VFMs (the ResNet-101 + FPN baseline, then each VFM with HGFA).
 #   python -m vg3s --multirun +experiment=table2 [preset=paper]
+#   ... seeds=3 (or seed=0,1,2): 3 seeds per row; the report compares each row with the ResNet-101 baseline row (Welch)
 defaults:
   - /pipeline: vggt_hgfa
 report:
@@ -10,6 +11,3 @@ hydra:
   sweeper:
     params:
       pipeline: gaussianformer2,dinov2_hgfa,vggt_hgfa,dggt_hgfa,dinov3_hgfa,dvgt_hgfa
-  callbacks:
-    report:
-      _target_: vg3s.report.callback.ReportCallback

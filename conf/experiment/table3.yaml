@@ -1,6 +1,7 @@
 # @package _global_
 # Table 3: HGFA vs the DPT head ("w/o HGFA") on VGGT.
 #   python -m vg3s --multirun +experiment=table3 [preset=paper]
+#   ... seeds=3 (or seed=0,1,2): 3 seeds per row; the report compares each row with HGFA (Welch)
 defaults:
   - /vfm: vggt
   - /adapter: hgfa
@@ -11,6 +12,3 @@ hydra:
   sweeper:
     params:
       adapter: hgfa,dpt
-  callbacks:
-    report:
-      _target_: vg3s.report.callback.ReportCallback

@@ -1,6 +1,7 @@
 # @package _global_
 # Table 4: full HGFA vs without GATF / TATR / LSFP on VGGT.
 #   python -m vg3s --multirun +experiment=table4 [preset=paper]
+#   ... seeds=3 (or seed=0,1,2): 3 seeds per row; the report compares each row with the full HGFA (Welch)
 defaults:
   - /vfm: vggt
   - /adapter: hgfa
@@ -11,6 +12,3 @@ hydra:
   sweeper:
     params:
       adapter: hgfa,hgfa_no_gatf,hgfa_no_tatr,hgfa_no_lsfp
-  callbacks:
-    report:
-      _target_: vg3s.report.callback.ReportCallback

@@ -1,6 +1,7 @@
 # @package _global_
 # Table 5: number of GATF groups K on VGGT (per-group lists follow the documented schedule rule).
 #   python -m vg3s --multirun +experiment=table5 [preset=paper]
+#   ... seeds=3 (or seed=0,1,2): 3 seeds per row; the report compares each row with K = 4 (Welch)
 defaults:
   - /vfm: vggt
   - /adapter: hgfa
@@ -11,6 +12,3 @@ hydra:
   sweeper:
     params:
       adapter.groups: 1,3,4,6
-  callbacks:
-    report:
-      _target_: vg3s.report.callback.ReportCallback

@@ -13,7 +13,7 @@ Subcommands (handled before Hydra sees the arguments)::
 Everything else is the Hydra app::
 
     python -m vg3s +vfm=vggt +adapter=hgfa [key=value ...]
-    python -m vg3s --multirun +experiment=table4
+    python -m vg3s --multirun +experiment=table4 seeds=3    # seeds=N: seed=0,...,N-1 (any sweep)
 """
 
 from __future__ import annotations
@@ -58,10 +58,11 @@ def _subcommand(name: str, argv: list[str]) -> int:
 def _hydra_app() -> int:
     import hydra
 
-    from vg3s.registry.compose import check_command_line
+    from vg3s.registry.compose import check_command_line, expand_seeds
     from vg3s.registry.hydra import conf_dir, register_configs
 
     register_configs()
+    sys.argv[1:] = expand_seeds(sys.argv[1:])  # seeds=N -> seed=0,...,N-1 (what Hydra and the jobs see)
     check_command_line(sys.argv[1:])  # every bad choice, key and value at once, before Hydra stops at the first
 
     @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="config")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 
@@ -55,3 +56,62 @@ def test_every_problem_of_a_command_line_is_reported_at_once():
     out = _run("+vfm=vggt", "+adapter=hgfa", "train.lr=-1", "seed=0,1", "train.keep_last=0,2", "-m", "--cfg", "job")
     assert out.returncode == 2 and "invalid command line (2 problems)" in out.stderr
     assert "train.lr: must be > 0, got -1.0" in out.stderr and "train.keep_last: must be >= 1" in out.stderr
+
+
+def test_a_missing_plus_is_one_line_naming_the_fix():
+    """The most common mistake: a group without a default chosen without '+' (single run and --multirun)."""
+    for args in (["+vfm=vggt", "adapter=hgfa"], ["--multirun", "+vfm=vggt", "adapter=hgfa,dpt", "seed=0,1"]):
+        out = _run(*args)
+        assert out.returncode == 2 and "Traceback" not in out.stderr and "ConfigCompositionException" not in out.stderr
+        assert len(out.stderr.strip().splitlines()) == 1, out.stderr
+        fix = "+adapter=hgfa" if "--multirun" not in args else "+adapter=hgfa,dpt"
+        assert f"adapter has no default to override, so choosing one takes a '+': {fix}" in out.stderr
+
+
+def test_group_mistakes_of_a_command_line():
+    import pytest
+
+    from vg3s.errors import ConfigError, PluginError
+    from vg3s.registry.compose import check_command_line
+
+    def problem(*argv: str) -> str:
+        with pytest.raises((ConfigError, PluginError)) as e:
+            check_command_line(list(argv))
+        return str(e.value)
+
+    assert "vfm=vggt: vfm has no default to override, so choosing one takes a '+': +vfm=vggt" in problem(
+        "vfm=vggt", "+adapter=hgfa")
+    msg = problem("+vfm=vggt", "+adapter=hgfa", "+data=synthetic")
+    assert "+data=synthetic: data has a default (data=synthetic), which only an override without '+' replaces: " \
+           "data=synthetic" in msg
+    msg = problem("+experiment=table3", "+adapter=dpt")
+    assert "adapter is already chosen by +experiment=table3" in msg and ": adapter=dpt" in msg
+    msg = problem("+vfm=vggt", "+adaptr=hgfa")
+    assert "+adaptr=hgfa: no config group or setting named 'adaptr'; did you mean +adapter=hgfa?" in msg
+    assert "did you mean data=synthetic?" in problem("+vfm=vggt", "+adapter=hgfa", "datas=synthetic")
+    msg = problem("vfm=vggtt", "+adapter=hgfa")  # a bad name and a missing '+': both, with the close matches
+    assert "no vfm plugin named 'vggtt'. Did you mean 'vggt'" in msg and "takes a '+': +vfm=vggtt" in msg
+    assert "'++' does not apply to a config group; choose it with data=synthetic" in problem(
+        "+vfm=vggt", "+adapter=hgfa", "++data=synthetic")
+    assert "+seed=1: seed is a setting already (seed=0), set without '+': seed=1" in problem(
+        "+vfm=vggt", "+adapter=hgfa", "+seed=1")
+    assert "vfm.variant: no vfm is chosen" in problem("vfm.variant=small")
+    assert "several values are a sweep, which runs with --multirun" in problem("+vfm=vggt", "+adapter=hgfa", "seed=0,1")
+    check_command_line(["+experiment=table3", "adapter=dpt"])  # the preset's defaults list has an adapter
+
+
+def test_the_seeds_shorthand():
+    import pytest
+
+    from vg3s.errors import ConfigError
+    from vg3s.registry.compose import check_command_line, expand_seeds
+
+    assert expand_seeds(["-m", "+experiment=table3", "seeds=3"]) == ["-m", "+experiment=table3", "seed=0,1,2"]
+    assert expand_seeds(["+vfm=vggt", "seeds=1"]) == ["+vfm=vggt", "seed=0"]
+    check_command_line(["--multirun", "+experiment=table5", "seeds=3", "vfm.variant=small"])
+    for argv, message in ((["+experiment=table3", "seeds=3"], "seeds=3 runs 3 jobs (seed=0,1,2), a sweep: add "
+                                                              "--multirun"),
+                          (["-m", "+experiment=table3", "seeds=0"], "a whole number >= 1"),
+                          (["-m", "+experiment=table3", "seeds=2", "seed=4"], "give either seeds=N")):
+        with pytest.raises(ConfigError, match=re.escape(message)):
+            check_command_line(argv)

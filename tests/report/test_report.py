@@ -63,7 +63,7 @@ def test_rows_follow_paper_order_with_seeds_averaged(sweep):
 def test_written_tables(sweep):
     paths = write_report(sweep, collect(sweep))
     md = paths["md"].read_text()
-    assert "| VG3S-base | ok | 2 | 35.00 ± 7.07 | 15.00 ± 7.07 | 33.29 | 21.10 |" in md
+    assert "| VG3S-base | ok | 2 | – | 35.00 ± 7.07 | 15.00 ± 7.07 | 33.29 | 21.10 |" in md  # no other row to compare
     assert "| w/o GATF | failed | 0 |" in md and "RuntimeError: boom" in md
     assert "| w/o LSFP | missing |" in md and "not comparable" in md
     with paths["csv"].open() as f:
@@ -76,7 +76,7 @@ def test_written_tables(sweep):
 def test_table1_has_per_class_columns_and_paper_row(tmp_path):
     _job(tmp_path, 0, "hgfa", {**_ok(0.5, 0.25, "dvgt"), "report": {"table": "table1", "row": "dvgt"}})
     md = write_report(tmp_path, collect(tmp_path))["md"].read_text()
-    header = md.splitlines()[4]
+    header = next(line for line in md.splitlines() if line.startswith("| Method"))
     assert all(c in header for c in SURROUNDOCC_LABELS.column_names)
     assert "| VG3S (Ours) (paper) |" in md and "42.42" in md
 
@@ -92,3 +92,4 @@ def test_cli_on_an_empty_directory(tmp_path):
     out = subprocess.run([sys.executable, "-m", "vg3s", "report", str(tmp_path)], capture_output=True, text=True,
                          check=False, timeout=120)
     assert out.returncode == 2 and "no Hydra job directories" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr

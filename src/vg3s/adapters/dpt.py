@@ -128,7 +128,6 @@ class DPT(Adapter):
         return PyramidSpec(tuple(self.level_strides), self.out_dim)
 
     def forward(self, tokens: VFMTokens) -> FeaturePyramid:
-        self.check_tokens(tokens)
         b, s = tokens.layers[0].shape[:2]
         h, w = self.grid
         rn = []  # lateral maps after resize + layer{i}_rn, finest first

@@ -99,7 +99,6 @@ class FPN(Adapter):
 
     def forward(self, tokens: VFMTokens) -> FeaturePyramid:
         """``tokens.layers[j] [B, S, h_j * w_j, D_j]`` -> levels ``[B, S, out_dim, h_k, w_k]``, finest first."""
-        self.check_tokens(tokens)
         b, s = tokens.layers[0].shape[:2]
         inputs = [tokens.grid_maps(j).flatten(0, 1) for j in range(self.start_level, self.in_spec.num_layers)]
         laterals = [conv(x) for conv, x in zip(self.lateral_convs, inputs)]

@@ -58,7 +58,6 @@ class HGFA(Adapter):
         return list(tokens.layers[k * m:(k + 1) * m])
 
     def forward(self, tokens: VFMTokens) -> FeaturePyramid:
-        self.check_tokens(tokens)
         b, s = tokens.layers[0].shape[:2]
         h, w = self.plan.grid
         levels = []

@@ -273,15 +273,24 @@ class PresetConfig(Node):
 
 @dataclass
 class ReportConfig(Node):
-    """``report``: set by the ``+experiment=`` sweeps: the paper table a job belongs to and its row.
+    """``report``: how ``python -m vg3s report`` lays out the sweep a job belongs to (docs/engine.md, "Sweep reports").
+
+    The ``+experiment=`` presets set ``table`` and ``row``; an ad-hoc sweep leaves them unset and its rows are the
+    overrides that differ between its jobs (``adapter=meanpool``), seeds aggregated.
 
     Attributes:
-        table: a table of :mod:`vg3s.report.paper`.
-        row: the job's row label (usually a Hydra choice, e.g. ``${hydra:runtime.choices.adapter}``).
+        table: a table of :mod:`vg3s.report.paper`, or ``None`` (an ad-hoc sweep).
+        row: the job's row key (usually a Hydra choice, e.g. ``${hydra:runtime.choices.adapter}``); ``None``: the
+            overrides that set this job apart from the others of its sweep.
+        reference: the row every other row is compared with (difference, 95 % CI, Welch's t-test): a row key
+            (``hgfa``, ``K=4``, ``adapter=hgfa``) or, in an ad-hoc sweep, the swept value alone (``hgfa``);
+            ``None``: the paper table's reference row (Table 2: the ResNet baseline, 3 and 4: HGFA, 5: K = 4), in
+            an ad-hoc sweep the first row.
     """
 
     table: str | None = None
     row: str | None = None
+    reference: str | None = None
 
 
 _DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?|mps|xpu(:\d+)?")
@@ -306,6 +315,7 @@ class AppConfig(Node):
         run_dir: an explicit run directory (wins over Hydra's ``hydra.run.dir`` and ``run_name``).
         retain_freed_memory: CPU runs: glibc keeps freed memory for reuse instead of re-faulting it, for the
             duration of the run (:mod:`vg3s.engine.memory`).
+        report: how the sweep report lays this job out (:class:`ReportConfig`; the presets set it).
         vfm / adapter / decoder / data: the chosen plugins' / components' nodes (``+vfm=``, ``+adapter=``,
             ``decoder=``, ``data=``), typed by their own config classes.
     """
@@ -325,7 +335,7 @@ class AppConfig(Node):
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     predict: PredictConfig = field(default_factory=PredictConfig)
-    report: ReportConfig | None = None
+    report: ReportConfig = field(default_factory=ReportConfig)
     vfm: Any = None
     adapter: Any = None
     decoder: Any = None

@@ -28,13 +28,19 @@ class PaperRow:
 
 @dataclass(frozen=True)
 class PaperTable:
-    """A table of the paper; every one is on nuScenes with SurroundOcc labels (``dataset``)."""
+    """A table of the paper; every one is on nuScenes with SurroundOcc labels (``dataset``).
+
+    ``reference``: the key of the row the others are compared with (difference, 95 % CI, Welch's t-test), the
+    row each table asks its question against (Table 2: the ResNet-101 baseline, Tables 3 and 4: the full HGFA,
+    Table 5: K = 4); ``None`` for a table of one row.
+    """
 
     name: str
     title: str
     rows: tuple[PaperRow, ...]
     per_class: bool = False
     dataset: str = "nuscenes"
+    reference: str | None = None
 
     def row(self, key: str) -> PaperRow | None:
         return next((r for r in self.rows if r.key == key), None)
@@ -59,29 +65,29 @@ TABLES: dict[str, PaperTable] = {t.name: t for t in (
         PaperRow("dggt", "VG3S-DGGT", 33.37, 20.81),
         PaperRow("dinov3", "VG3S-DINOv3", 33.20, 21.36),
         PaperRow("dvgt", "VG3S-DVGT", 34.41, 21.52),
-    )),
+    ), reference="resnet101"),
     PaperTable("table3", "Table 3: effect of the HGFA (VGGT)", (
         _BASE,
         PaperRow("dpt", "w/o HGFA", 30.59, 19.31),
-    )),
+    ), reference="hgfa"),
     PaperTable("table4", "Table 4: components of the HGFA (VGGT)", (
         _BASE,
         PaperRow("hgfa_no_gatf", "w/o GATF", 32.52, 20.43),
         PaperRow("hgfa_no_tatr", "w/o TATR", 32.70, 20.38),
         PaperRow("hgfa_no_lsfp", "w/o LSFP", 32.57, 20.33),
-    )),
+    ), reference="hgfa"),
     PaperTable("table5", "Table 5: number of groups K in the GATF (VGGT)", (
         PaperRow("K=1", "K = 1", 31.45, 19.52),
         PaperRow("K=3", "K = 3", 32.66, 20.25),
         PaperRow("K=4", "K = 4", 33.29, 21.10),
         PaperRow("K=6", "K = 6", 32.57, 20.55),
-    )),
+    ), reference="K=4"),
     PaperTable("ministudy", "Mini-study: pretrained demo VFMs (demo scale; paper numbers = Table 2, nuScenes)", (
         PaperRow("gaussianformer2", "GaussianFormer-2 (trainable ResNet + FPN)", 30.56, 20.02),
         PaperRow("vggt_random_hgfa", "VG3S-VGGT, random init (control)", None, None),
         PaperRow("dinov2_hgfa", "VG3S-DINOv2, semantic-only pretrained", 32.34, 20.42),
         PaperRow("vggt_hgfa", "VG3S-VGGT, geometry pretrained", 33.29, 21.10),
-    )),
+    ), reference="gaussianformer2"),
 )}
 
 

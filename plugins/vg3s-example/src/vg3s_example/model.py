@@ -64,7 +64,6 @@ class ExamplePyramid(Adapter):
         return PyramidSpec(tuple(self.in_spec.strides[0] / f for f in self.factors), self.out_dim)
 
     def forward(self, tokens: VFMTokens) -> FeaturePyramid:
-        self.check_tokens(tokens)
         m = len(tokens.layers) // self.levels
         h, w = tokens.grids[0]
         maps = []
