@@ -17,7 +17,7 @@ from vg3s.vfm.loading import read_state_dict
 from vg3s.vfm.pretrain import cli, loop
 from vg3s.vfm.pretrain.data import PRETRAIN_SEED, PoolSpec, check_disjoint, point_maps, pose_encoding, render_sample
 from vg3s.vfm.pretrain.heads import DenseHead, spread_layers
-from vg3s.vfm.pretrain.objectives import CameraTokenTap, conf_regression
+from vg3s.vfm.pretrain.objectives import camera_token_tap, conf_regression
 
 # a tiny pool: one scene, one key frame, small images (native 36 x 64 -> 28 x 56, patch multiple of 14)
 TINY = ["--scenes", "1", "--frames", "1", "--native-size", "36", "64", "--image-size", "28", "56",
@@ -114,30 +114,30 @@ def test_spread_layers_ends_at_the_last_layer():
 
 def test_dense_head_and_camera_tap_shapes():
     vfm = loop.build_backbone("vggt", "tiny")
-    tap = CameraTokenTap(vfm.encoder)
+    tap = camera_token_tap(vfm.encoder)
     images = torch.rand(2, 1, 3, 3, 28, 56)
     tokens = vfm(images)
-    cam = tap.pop(2, 3)
+    cam = tap.pop(2, 1, 3)[:, 0]
     assert cam.shape == (2, 3, 2 * vfm.encoder.embed_dim)
     head = DenseHead(vfm.spec((28, 56)), out_channels=5)
     assert head(tokens).shape == (2, 3, 5, 28, 56)
     tap.remove()
-    with pytest.raises(TypeError, match="VGGT-style aggregator"):
-        CameraTokenTap(loop.build_backbone("dinov2", "tiny").encoder)
+    with pytest.raises(TypeError, match="--vfm vggt or dggt"):
+        camera_token_tap(loop.build_backbone("dinov2", "tiny").encoder)
 
 
 # --------------------------------------------------------------------------- CLI end to end
 @pytest.mark.parametrize("family", ["vggt", "dinov2"])
 def test_cli_trains_exports_and_the_loss_falls(tmp_path, cache, family):
     out, shipped = tmp_path / family, tmp_path / "weights"
-    argv = ["--vfm", family, "--steps", "8", "--lr", "3e-3", "--out", str(out), "--cache-dir", str(cache), *TINY,
-            "--ship", "--weights-dir", str(shipped)]
+    objective = "geometry" if family == "vggt" else "supervised-2d"
+    argv = ["--vfm", family, "--objective", objective, "--steps", "8", "--lr", "3e-3", "--out", str(out),
+            "--cache-dir", str(cache), *TINY, "--ship", "--weights-dir", str(shipped)]
     assert cli.main(argv) == 0
     hist = _history(out)
     assert len(hist) == 8
     first, last = np.mean([h["loss"] for h in hist[:2]]), np.mean([h["loss"] for h in hist[-2:]])
     assert last < 0.9 * first
-    objective = "geometry" if family == "vggt" else "semantic"
     path = out / f"{family}-tiny-{objective}.safetensors"
     state = read_state_dict(path)
     prefix = "aggregator." if family == "vggt" else ""
@@ -155,17 +155,22 @@ def test_cli_trains_exports_and_the_loss_falls(tmp_path, cache, family):
         fresh = loop.build_backbone(family, "tiny")
     assert not torch.equal(fresh.encoder.state_dict()[key], vfm.encoder.state_dict()[key])
     # --ship: copied beside a manifest entry that the demo-default resolver finds and hash-checks
-    entry = W.entry(family, "tiny", weights_dir=shipped)
+    entry = W.entry(family, "tiny", weights_dir=shipped, objective=objective)
     assert entry["command"] == "python -m vg3s pretrain " + " ".join(argv)
     assert entry["steps"] == 8 and entry["seeds"]["scene_seed"] == PRETRAIN_SEED
     assert entry["generator_version"] == GENERATOR_VERSION
     assert entry["final_losses"]["loss"] == pytest.approx(hist[-1]["loss"], rel=1e-4)
-    assert W.default_weights(family, "tiny", weights_dir=shipped) == str(shipped / entry["file"])
+    assert entry["labels_used"] is True and entry["control"] is (objective == "supervised-2d")
+    # the supervised-2d control is never a family's demo default, only demo:supervised-2d reaches it
+    want = None if entry["control"] else str(shipped / entry["file"])
+    assert W.default_weights(family, "tiny", weights_dir=shipped) == want
+    assert W.default_weights(family, "tiny", weights_dir=shipped, objective=objective) == str(shipped / entry["file"])
     assert W.sha256_of(shipped / entry["file"]) == W.sha256_of(path)
 
 
 def test_resume_after_interrupt_matches_an_uninterrupted_run(tmp_path, cache, monkeypatch):
-    args = ["--vfm", "dinov2", "--steps", "4", "--ckpt-every", "1", "--cache-dir", str(cache), *TINY]
+    args = ["--vfm", "dinov2", "--objective", "supervised-2d", "--steps", "4", "--ckpt-every", "1", "--cache-dir",
+            str(cache), *TINY]
     straight = tmp_path / "straight"
     assert cli.main([*args, "--out", str(straight)]) == 0
 
@@ -183,8 +188,8 @@ def test_resume_after_interrupt_matches_an_uninterrupted_run(tmp_path, cache, mo
     assert torch.load(resumed / "checkpoint.pt", weights_only=True)["step"] == 2
     monkeypatch.setattr(loop, "make_batch", real)
     assert cli.main([*args, "--out", str(resumed), "--resume"]) == 0
-    a = read_state_dict(straight / "dinov2-tiny-semantic.safetensors")
-    b = read_state_dict(resumed / "dinov2-tiny-semantic.safetensors")
+    a = read_state_dict(straight / "dinov2-tiny-supervised-2d.safetensors")
+    b = read_state_dict(resumed / "dinov2-tiny-supervised-2d.safetensors")
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
     assert [h["loss"] for h in _history(straight)] == pytest.approx([h["loss"] for h in _history(resumed)])

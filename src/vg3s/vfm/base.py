@@ -25,7 +25,7 @@ from vg3s.interfaces import VFM, VFMTokens
 from vg3s.ops.checks import check_finite
 from vg3s.vfm.hub import resolve_weights
 from vg3s.vfm.loading import CheckpointLayout, load_weights, warn_random_init
-from vg3s.weights import DEMO, RANDOM, default_weights
+from vg3s.weights import DEMO, RANDOM, default_weights, demo_objective
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "EncoderVFM", "pick_variant", "finish_build", "build_variant"]
 
@@ -87,8 +87,13 @@ def finish_build(vfm: V, weights: str | None) -> V:
     ``vfm.encoder`` (strict) or warn that it is random (not for ``"random"``, random on
     purpose); cast for frozen bf16."""
     layout = vfm.layout
-    if weights == DEMO:  # the small weights vg3s ships for the demo preset (vg3s/weights/manifest.json)
-        weights = default_weights(layout.family.lower(), vfm.variant)  # None: no shipped file -> random init
+    is_demo, objective = demo_objective(weights)
+    if is_demo:  # the small weights vg3s ships (vg3s/weights/manifest.json): demo = the family's own objective,
+        # demo:<objective> another one (the supervised-2d control); None: nothing shipped -> random init
+        weights = default_weights(layout.family.lower(), vfm.variant, objective=objective)
+        if weights is None and objective is not None:
+            raise ConfigError(f"vfm.weights={DEMO}:{objective}: vg3s ships no {layout.family} {vfm.variant!r} weights "
+                              f"trained with {objective!r}; see vg3s/weights/manifest.json")
     if weights == RANDOM:
         pass  # random on purpose: no warning
     elif weights:  # official / hf:// / https:// are downloaded (once) and verified first

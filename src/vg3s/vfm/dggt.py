@@ -20,7 +20,7 @@ from vg3s.vfm.base import EncoderVFM, build_variant
 from vg3s.vfm.loading import CheckpointLayout
 from vg3s.vfm.vggt import vggt_model
 
-__all__ = ["DGGT", "build_dggt", "VARIANTS", "dggt_tiny", "dggt_small", "dggt_base"]
+__all__ = ["DGGT", "build_dggt", "VARIANTS", "dggt_tiny", "dggt_deep", "dggt_small", "dggt_base"]
 
 
 class DGGT(EncoderVFM):
@@ -39,6 +39,11 @@ def dggt_tiny(**kw: Any) -> DGGT:
     return vggt_model(DGGT, "tiny", 64, 4, 4, img_size=224, **kw)
 
 
+def dggt_deep(**kw: Any) -> DGGT:
+    """CPU demo size, N = 12: the VGGT ``deep`` architecture (width 64) under DGGT's checkpoint layout."""
+    return vggt_model(DGGT, "deep", 64, 12, 4, img_size=224, **kw)
+
+
 def dggt_small(**kw: Any) -> DGGT:
     """CPU test size: the VGGT ``small`` architecture (width 128, N = 12) under DGGT's checkpoint layout."""
     return vggt_model(DGGT, "small", 128, 12, 4, img_size=224, **kw)
@@ -49,7 +54,7 @@ def dggt_base(**kw: Any) -> DGGT:
     return vggt_model(DGGT, "dggt", 1024, 24, 16, **kw)
 
 
-VARIANTS = {"tiny": dggt_tiny, "small": dggt_small, "dggt": dggt_base}
+VARIANTS = {"tiny": dggt_tiny, "deep": dggt_deep, "small": dggt_small, "dggt": dggt_base}
 
 
 def build_dggt(variant: str = "dggt", weights: str | None = None, frozen: bool = True,

@@ -26,7 +26,7 @@ from vg3s.vfm.layers import Block, PatchEmbed, ViTBackbone, init_vit_weights_
 from vg3s.vfm.loading import CheckpointLayout
 
 __all__ = ["DINOv2ViT", "DINOv2", "dinov2", "build_dinov2", "VARIANTS"] + [
-    "dinov2_tiny", "dinov2_small", "dinov2_vits14", "dinov2_vitb14", "dinov2_vitl14", "dinov2_vitg14",
+    "dinov2_tiny", "dinov2_deep", "dinov2_small", "dinov2_vits14", "dinov2_vitb14", "dinov2_vitl14", "dinov2_vitg14",
     "dinov2_vits14_reg", "dinov2_vitb14_reg", "dinov2_vitl14_reg", "dinov2_vitg14_reg",
 ]
 
@@ -60,7 +60,7 @@ class DINOv2ViT(ViTBackbone):
             Block(embed_dim, num_heads, mlp_ratio, init_values=init_values, norm_eps=1e-6, ffn=ffn)
             for _ in range(depth))
         self.norm = nn.LayerNorm(embed_dim, eps=1e-6)
-        self.mask_token = nn.Parameter(torch.zeros(1, embed_dim))  # masked-image training only; kept for the keys
+        self.mask_token = nn.Parameter(torch.zeros(1, embed_dim))  # iBOT masking (vg3s.vfm.pretrain.ssl)
         # official init: pos_embed trunc-normal 0.02, CLS and registers normal 1e-6, timm Linear init
         nn.init.trunc_normal_(self.pos_embed, std=0.02)
         nn.init.normal_(self.cls_token, std=1e-6)
@@ -86,9 +86,11 @@ class DINOv2ViT(ViTBackbone):
         patch = patch.permute(0, 2, 3, 1).reshape(1, h * w, -1)
         return torch.cat((pos[:, :1].float(), patch), dim=1).to(pos.dtype)
 
-    def prepare_tokens(self, x: Tensor) -> tuple[Tensor, None]:
+    def prepare_tokens(self, x: Tensor, masks: Tensor | None = None) -> tuple[Tensor, None]:
         h, w = x.shape[-2] // self.patch_size, x.shape[-1] // self.patch_size
         t = self.patch_embed(x)
+        if masks is not None:  # iBOT: masked patch embeddings become the mask token, before the positions
+            t = torch.where(masks[..., None], self.mask_token.to(t.dtype)[None], t)
         t = torch.cat((self.cls_token.expand(t.shape[0], -1, -1).to(t.dtype), t), dim=1)
         t = t + self.interpolate_pos_encoding(h, w)
         if self.register_tokens is not None:
@@ -116,6 +118,11 @@ def dinov2(variant: str, embed_dim: int, depth: int, num_heads: int, *, register
 def dinov2_tiny(**kw: Any) -> DINOv2:
     """CPU demo size: width 64, 4 blocks, 4 heads, 4 registers, pos_embed for 224 px (~0.2M parameters)."""
     return dinov2("tiny", 64, 4, 4, registers=4, img_size=224, **kw)
+
+
+def dinov2_deep(**kw: Any) -> DINOv2:
+    """CPU demo size with N = 12: width 64, 12 blocks, 4 heads, 4 registers, 224-px pos_embed (~0.7M parameters)."""
+    return dinov2("deep", 64, 12, 4, registers=4, img_size=224, **kw)
 
 
 def dinov2_small(**kw: Any) -> DINOv2:
@@ -164,7 +171,7 @@ def dinov2_vitg14_reg(**kw: Any) -> DINOv2:
 
 
 VARIANTS = {
-    "tiny": dinov2_tiny, "small": dinov2_small,
+    "tiny": dinov2_tiny, "deep": dinov2_deep, "small": dinov2_small,
     "vits14": dinov2_vits14, "vitb14": dinov2_vitb14, "vitl14": dinov2_vitl14, "vitg14": dinov2_vitg14,
     "vits14_reg": dinov2_vits14_reg, "vitb14_reg": dinov2_vitb14_reg, "vitl14_reg": dinov2_vitl14_reg,
     "vitg14_reg": dinov2_vitg14_reg,

@@ -27,8 +27,8 @@ from vg3s.vfm.layers import Block, DINOv3Rope, PatchEmbed, RopeTable, ViTBackbon
 from vg3s.vfm.loading import CheckpointLayout
 
 __all__ = ["DINOv3ViT", "DINOv3", "dinov3", "build_dinov3", "VARIANTS"] + [
-    "dinov3_tiny", "dinov3_small", "dinov3_vits16", "dinov3_vits16plus", "dinov3_vitb16", "dinov3_vitl16",
-    "dinov3_vitl16plus", "dinov3_vith16plus", "dinov3_vit7b16",
+    "dinov3_tiny", "dinov3_deep", "dinov3_small", "dinov3_vits16", "dinov3_vits16plus", "dinov3_vitb16",
+    "dinov3_vitl16", "dinov3_vitl16plus", "dinov3_vith16plus", "dinov3_vit7b16",
 ]
 
 
@@ -53,16 +53,18 @@ class DINOv3ViT(ViTBackbone):
                   mask_k_bias=True)
             for _ in range(depth))
         self.norm = nn.LayerNorm(embed_dim, eps=1e-5)
-        self.mask_token = nn.Parameter(torch.zeros(1, embed_dim))  # masked-image training only; kept for the keys
+        self.mask_token = nn.Parameter(torch.zeros(1, embed_dim))  # iBOT masking (vg3s.vfm.pretrain.ssl)
         # official init: CLS and storage tokens normal 0.02, mask token zero, timm Linear init
         nn.init.normal_(self.cls_token, std=0.02)
         if self.storage_tokens is not None:
             nn.init.normal_(self.storage_tokens, std=0.02)
         init_vit_weights_(self)
 
-    def prepare_tokens(self, x: Tensor) -> tuple[Tensor, RopeTable]:
+    def prepare_tokens(self, x: Tensor, masks: Tensor | None = None) -> tuple[Tensor, RopeTable]:
         h, w = x.shape[-2] // self.patch_size, x.shape[-1] // self.patch_size
         t = self.patch_embed(x)
+        if masks is not None:  # iBOT: masked patch embeddings become the mask token
+            t = torch.where(masks[..., None], self.mask_token.to(t.dtype)[None], t)
         prefix = [self.cls_token] + ([self.storage_tokens] if self.storage_tokens is not None else [])
         prefix_t = torch.cat(prefix, dim=1).expand(t.shape[0], -1, -1).to(t.dtype)
         return torch.cat((prefix_t, t), dim=1), self.rope_embed.table(h, w, self.num_prefix)
@@ -86,6 +88,11 @@ def dinov3(variant: str, embed_dim: int, depth: int, num_heads: int, *, ffn_rati
 def dinov3_tiny(**kw: Any) -> DINOv3:
     """CPU demo size: width 64, 4 blocks, 4 heads, 4 storage tokens (~0.2M parameters)."""
     return dinov3("tiny", 64, 4, 4, **kw)
+
+
+def dinov3_deep(**kw: Any) -> DINOv3:
+    """CPU demo size with N = 12: width 64, 12 blocks, 4 heads, 4 storage tokens (~0.7M parameters)."""
+    return dinov3("deep", 64, 12, 4, **kw)
 
 
 def dinov3_small(**kw: Any) -> DINOv3:
@@ -129,8 +136,8 @@ def dinov3_vit7b16(**kw: Any) -> DINOv3:
 
 
 VARIANTS = {
-    "tiny": dinov3_tiny, "small": dinov3_small, "vits16": dinov3_vits16, "vits16plus": dinov3_vits16plus,
-    "vitb16": dinov3_vitb16, "vitl16": dinov3_vitl16, "vitl16plus": dinov3_vitl16plus,
+    "tiny": dinov3_tiny, "deep": dinov3_deep, "small": dinov3_small, "vits16": dinov3_vits16,
+    "vits16plus": dinov3_vits16plus, "vitb16": dinov3_vitb16, "vitl16": dinov3_vitl16, "vitl16plus": dinov3_vitl16plus,
     "vith16plus": dinov3_vith16plus, "vit7b16": dinov3_vit7b16,
 }
 

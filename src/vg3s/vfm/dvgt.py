@@ -33,7 +33,8 @@ from vg3s.vfm.dinov3 import DINOv3ViT
 from vg3s.vfm.layers import VGGTRope2D
 from vg3s.vfm.loading import CheckpointLayout
 
-__all__ = ["DVGTAggregator", "DVGT", "dvgt_model", "build_dvgt", "VARIANTS", "dvgt_tiny", "dvgt_small", "dvgt_1"]
+__all__ = ["DVGTAggregator", "DVGT", "dvgt_model", "build_dvgt", "VARIANTS", "dvgt_tiny", "dvgt_deep", "dvgt_small",
+           "dvgt_1"]
 
 
 class DVGTAggregator(AggregatorBase):
@@ -101,6 +102,11 @@ def dvgt_tiny(**kw: Any) -> DVGT:
     return dvgt_model("tiny", 64, 4, 4, **kw)
 
 
+def dvgt_deep(**kw: Any) -> DVGT:
+    """CPU demo size with N = 12: width 64, 4 heads, 12 DINOv3 + 12 x 3 AA blocks (~2.5M parameters)."""
+    return dvgt_model("deep", 64, 12, 4, **kw)
+
+
 def dvgt_small(**kw: Any) -> DVGT:
     """CPU test size: width 128, 4 heads, 12 DINOv3 + 12 x 3 AA blocks (N = 12; ~9.6M parameters)."""
     return dvgt_model("small", 128, 12, 4, **kw)
@@ -111,7 +117,7 @@ def dvgt_1(**kw: Any) -> DVGT:
     return dvgt_model("dvgt-1", 1024, 24, 16, **kw)
 
 
-VARIANTS = {"tiny": dvgt_tiny, "small": dvgt_small, "dvgt-1": dvgt_1}
+VARIANTS = {"tiny": dvgt_tiny, "deep": dvgt_deep, "small": dvgt_small, "dvgt-1": dvgt_1}
 
 
 def build_dvgt(variant: str = "dvgt-1", weights: str | None = None, frozen: bool = True,

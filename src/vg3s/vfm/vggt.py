@@ -31,7 +31,7 @@ from vg3s.vfm.layers import VGGTRope2D
 from vg3s.vfm.loading import CheckpointLayout
 
 __all__ = ["VGGTAggregator", "VGGT", "vggt_model", "build_vggt", "VARIANTS",
-           "vggt_tiny", "vggt_small", "vggt_1b"]
+           "vggt_tiny", "vggt_deep", "vggt_small", "vggt_1b"]
 
 class VGGTAggregator(AggregatorBase):
     """The VGGT aggregator with the official attribute names.
@@ -93,6 +93,12 @@ def vggt_tiny(**kw: Any) -> VGGT:
     return vggt_model(VGGT, "tiny", 64, 4, 4, img_size=224, **kw)
 
 
+def vggt_deep(**kw: Any) -> VGGT:
+    """CPU demo size with the official depth pattern: width 64, 4 heads, 12 DINO + 12 x 2 AA blocks (N = 12, so
+    K = 1, 2, 3, 4, 6, 12 HGFA groups all divide it; ~1.9M parameters)."""
+    return vggt_model(VGGT, "deep", 64, 12, 4, img_size=224, **kw)
+
+
 def vggt_small(**kw: Any) -> VGGT:
     """CPU test size: width 128, 4 heads, 12 DINO + 12 x 2 AA blocks (N = 12; ~7.3M parameters)."""
     return vggt_model(VGGT, "small", 128, 12, 4, img_size=224, **kw)
@@ -103,7 +109,7 @@ def vggt_1b(**kw: Any) -> VGGT:
     return vggt_model(VGGT, "vggt-1b", 1024, 24, 16, **kw)
 
 
-VARIANTS = {"tiny": vggt_tiny, "small": vggt_small, "vggt-1b": vggt_1b}
+VARIANTS = {"tiny": vggt_tiny, "deep": vggt_deep, "small": vggt_small, "vggt-1b": vggt_1b}
 
 
 def build_vggt(variant: str = "vggt-1b", weights: str | None = None, frozen: bool = True,

@@ -22,13 +22,16 @@ from typing import Any
 
 from vg3s.errors import CheckpointError
 
-__all__ = ["WEIGHTS_DIR", "MANIFEST_NAME", "DEMO", "RANDOM", "sha256_of", "manifest", "entry",
-           "default_weights"]
+__all__ = ["WEIGHTS_DIR", "MANIFEST_NAME", "DEMO", "RANDOM", "CONTROL_OBJECTIVES", "sha256_of", "manifest", "entry",
+           "demo_objective", "default_weights"]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent
 MANIFEST_NAME = "manifest.json"
 #: the ``vfm.weights`` value that asks for the shipped demo weights of the configured variant
 DEMO = "demo"
+#: objectives that answer another question than the family's own training (the label-supervised 2D control):
+#: shipped under their own name, reachable only as ``vfm.weights=demo:<objective>``, never the family's default
+CONTROL_OBJECTIVES = ("supervised-2d",)
 #: the ``vfm.weights`` value that keeps the random initialisation on purpose (pretraining from scratch, the
 #: random-init control of an ablation): no "randomly initialised" warning, unlike ``None``
 RANDOM = "random"
@@ -56,16 +59,28 @@ def manifest(weights_dir: str | Path = WEIGHTS_DIR) -> dict[str, Any]:
     return data
 
 
-def entry(family: str, variant: str, weights_dir: str | Path = WEIGHTS_DIR) -> dict[str, Any] | None:
-    """The manifest entry of ``family`` / ``variant``, or ``None``."""
+def entry(family: str, variant: str, weights_dir: str | Path = WEIGHTS_DIR, objective: str | None = None
+          ) -> dict[str, Any] | None:
+    """The manifest entry of ``family`` / ``variant`` trained with ``objective`` (default: the family's own, i.e. the
+    entry not marked ``control``), or ``None``."""
     return next((e for e in manifest(weights_dir)["weights"]
-                 if e.get("family") == family and e.get("variant") == variant), None)
+                 if e.get("family") == family and e.get("variant") == variant
+                 and (e.get("objective") == objective if objective else not e.get("control", False))), None)
 
 
-def default_weights(family: str, variant: str, weights_dir: str | Path = WEIGHTS_DIR, verify: bool = True
-                    ) -> str | None:
-    """Path of the shipped weights of ``family`` / ``variant`` (hash-checked), or ``None`` if none are shipped."""
-    e = entry(family, variant, weights_dir)
+def demo_objective(weights: str | None) -> tuple[bool, str | None]:
+    """``("demo", None)`` -> ``(True, None)``; ``"demo:supervised-2d"`` -> ``(True, "supervised-2d")``; else
+    ``(False, None)``."""
+    if not isinstance(weights, str) or not (weights == DEMO or weights.startswith(DEMO + ":")):
+        return False, None
+    return True, weights.partition(":")[2] or None
+
+
+def default_weights(family: str, variant: str, weights_dir: str | Path = WEIGHTS_DIR, verify: bool = True,
+                    objective: str | None = None) -> str | None:
+    """Path of the shipped weights of ``family`` / ``variant`` (hash-checked; ``objective`` as in :func:`entry`), or
+    ``None`` if none are shipped."""
+    e = entry(family, variant, weights_dir, objective)
     if e is None:
         return None
     path = Path(weights_dir) / e["file"]

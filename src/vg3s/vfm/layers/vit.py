@@ -51,8 +51,10 @@ class ViTBackbone(nn.Module):
     def token_dims(self) -> tuple[int, ...]:
         return (self.embed_dim,) * self.num_layers
 
-    def prepare_tokens(self, x: Tensor) -> tuple[Tensor, RopeTable | None]:  # pragma: no cover - abstract
-        """``x [N, 3, H, W]`` -> tokens ``[N, num_prefix + h*w, D]`` and the RoPE table (or ``None``)."""
+    def prepare_tokens(self, x: Tensor, masks: Tensor | None = None
+                       ) -> tuple[Tensor, RopeTable | None]:  # pragma: no cover - abstract
+        """``x [N, 3, H, W]`` -> tokens ``[N, num_prefix + h*w, D]`` and the RoPE table (or ``None``); the patch
+        embeddings at ``masks [N, h*w]`` (bool) are replaced by ``mask_token`` (iBOT's masked-image training)."""
         raise NotImplementedError
 
     def forward_features(self, x: Tensor) -> Tensor:

@@ -2,9 +2,11 @@
 
 Examples::
 
-    python -m vg3s pretrain --vfm vggt --steps 1500 --out runs/pt-vggt            # geometry objective
-    python -m vg3s pretrain --vfm dinov2 --steps 1500 --out runs/pt-dinov2        # semantic-only objective
-    python -m vg3s pretrain --vfm vggt --steps 1500 --out runs/pt-vggt --resume   # continue after Ctrl-C
+    python -m vg3s pretrain --vfm vggt --variant deep --steps 1500 --out runs/pt-vggt    # 3D-supervised (geometry)
+    python -m vg3s pretrain --vfm dvgt --variant deep --out runs/pt-dvgt                 # ego geometry over 2 frames
+    python -m vg3s pretrain --vfm dinov2 --variant deep --lr 4e-4 --out runs/pt-dinov2   # self-supervised, no labels
+    python -m vg3s pretrain --vfm dinov2 --objective supervised-2d --out runs/pt-sup2d   # the label-supervised control
+    python -m vg3s pretrain ... --resume      # continue after Ctrl-C / kill (same settings; others are refused)
     python -m vg3s pretrain ... --ship        # also copy the backbone into vg3s/weights/ + manifest
 """
 
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import shlex
+import signal
 import sys
 from collections.abc import Sequence
 
@@ -19,7 +22,8 @@ import torch
 
 from vg3s.vfm.pretrain.data import PRETRAIN_SEED, PoolSpec
 from vg3s.vfm.pretrain.export import ship
-from vg3s.vfm.pretrain.loop import PretrainConfig, pretrain
+from vg3s.vfm.pretrain.loop import DEFAULT_OBJECTIVE, FAMILIES, PretrainConfig, pretrain
+from vg3s.vfm.pretrain.objectives import objectives
 from vg3s.weights import WEIGHTS_DIR
 
 __all__ = ["parser", "main"]
@@ -28,10 +32,13 @@ __all__ = ["parser", "main"]
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m vg3s pretrain",
                                 description="Pretrain a small VFM on synthetic multi-view data (demo weights).")
-    p.add_argument("--vfm", dest="family", default="vggt", help="family: vggt (geometry) or dinov2 (semantic)")
-    p.add_argument("--variant", default="tiny", help="size variant (tiny, small)")
-    p.add_argument("--objective", default=None, choices=("geometry", "semantic"),
-                   help="default: geometry for vggt, semantic for dinov2")
+    p.add_argument("--vfm", dest="family", default="vggt", help="family: " + ", ".join(FAMILIES))
+    p.add_argument("--variant", default="tiny", help="size variant (tiny, deep, small)")
+    p.add_argument("--objective", default=None, choices=tuple(objectives()),
+                   help="default: the family's own (" + ", ".join(f"{f} {o}" for f, o in DEFAULT_OBJECTIVE.items())
+                   + "); supervised-2d is the label-supervised control")
+    p.add_argument("--window", type=int, default=2,
+                   help="ego-geometry (dvgt): consecutive key frames per sample, T >= 2 (at most --frames)")
     p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--lr", type=float, default=1e-3)
@@ -65,13 +72,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser().parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(max(1, args.threads))
+    # `kill PID` checkpoints like Ctrl-C, so a background run can be stopped and resumed in pieces
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
 
     try:
         pool = PoolSpec(num_scenes=args.scenes, frames_per_scene=args.frames, seed=args.scene_seed,
                         voxel_size=args.voxel_size, native_size=tuple(args.native_size),
                         image_size=tuple(args.image_size))
         cfg = PretrainConfig(family=args.family, variant=args.variant, objective=args.objective, steps=args.steps,
-                             batch_size=args.batch_size, lr=args.lr, grad_weight=args.grad_weight,
+                             batch_size=args.batch_size, lr=args.lr, grad_weight=args.grad_weight, window=args.window,
                              precision=args.precision,
                              photometric=not args.no_photometric, seed=args.seed, out=args.out,
                              cache_dir=args.cache_dir, ckpt_every=args.ckpt_every, log_every=args.log_every,
@@ -93,7 +102,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                      command="python -m vg3s pretrain " + shlex.join(argv),
                      seeds={"train_seed": cfg.seed, "scene_seed": pool.seed,
                             "scene_indices": [0, pool.num_scenes - 1], "frames_per_scene": pool.frames_per_scene},
-                     steps=result.steps, final_losses=final, wall_s=result.wall_s, weights_dir=where)
+                     steps=result.steps, final_losses=final, wall_s=result.wall_s, labels_used=result.labels_used,
+                     weights_dir=where)
         print(f"shipped as {where}/{entry['file']} (sha256 {entry['sha256'][:12]}...)")
     return 0
 

@@ -13,7 +13,10 @@ bicubic RGB, nearest-neighbour targets), with
 * ``depth [S, H, W]``: z-depth in metres of each pixel's first hit (``0`` = sky, invalid);
 * ``labels [S, H, W]``: the hit voxel's class ``1..16`` or ``17`` for sky;
 * ``intrinsic [S, 3, 3]`` at the output size and ``cam_to_ref [S, 4, 4]``: camera ``i`` to camera 0
-  (``CAM_FRONT``, VGGT's reference view) -- point maps are ``cam_to_ref @ (K^-1 [u, v, 1] * z)``.
+  (``CAM_FRONT``, VGGT's reference view) -- point maps are ``cam_to_ref @ (K^-1 [u, v, 1] * z)``;
+* ``cam_to_ego [S, 4, 4]`` (the rig) and ``ego_to_first [4, 4]``: the ego pose of the key frame in the ego
+  frame of its scene's first key frame -- DVGT's targets over ``T`` consecutive key frames of a scene
+  (:func:`temporal_targets`).
 
 A pool of samples is rendered once into a cache directory (one ``.npz`` per scene, written
 atomically) keyed by a hash of the generation parameters, and reused by later runs.
@@ -39,13 +42,13 @@ from vg3s.data.world import EMPTY, generate_scene
 from vg3s.fileio import atomic_path
 
 __all__ = ["PRETRAIN_SEED", "SKY_LABEL", "PoolSpec", "check_disjoint", "render_sample", "ensure_pool", "load_pool",
-           "pose_encoding", "point_maps"]
+           "pose_encoding", "point_maps", "rigid_encoding", "temporal_targets"]
 
 #: base scene seed of the pretraining pool (scenes ``rng([PRETRAIN_SEED, i])``)
 PRETRAIN_SEED = 7_000_000_007
 #: label of pixels that see no voxel (the renderer's empty label)
 SKY_LABEL = EMPTY
-_KEYS = ("images", "depth", "labels", "intrinsic", "cam_to_ref")
+_KEYS = ("images", "depth", "labels", "intrinsic", "cam_to_ref", "cam_to_ego", "ego_to_first")
 
 
 @dataclass(frozen=True)
@@ -66,7 +69,7 @@ class PoolSpec:
 
     @property
     def key(self) -> str:
-        payload = json.dumps({"generator": GENERATOR_VERSION, "pool": 2, **asdict(self)}, sort_keys=True)
+        payload = json.dumps({"generator": GENERATOR_VERSION, "pool": 3, **asdict(self)}, sort_keys=True)
         return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
     @property
@@ -95,16 +98,18 @@ def render_sample(spec: PoolSpec, scene_index: int) -> dict[str, np.ndarray]:
     """Render every key frame of pretraining scene ``scene_index``.
 
     Returns arrays with a leading frame axis ``F``: ``images [F, S, H, W, 3]`` uint8, ``depth [F, S, H, W]``
-    float32 metres (0 = sky), ``labels [F, S, H, W]`` uint8, ``intrinsic [F, S, 3, 3]``, ``cam_to_ref [F, S, 4, 4]``.
+    float32 metres (0 = sky), ``labels [F, S, H, W]`` uint8, ``intrinsic [F, S, 3, 3]``, ``cam_to_ref [F, S, 4, 4]``,
+    ``cam_to_ego [F, S, 4, 4]``, ``ego_to_first [F, 4, 4]``.
     """
     scene = generate_scene(spec.seed, scene_index, spec.pc_range, spec.voxel_size, spec.native_size,
                            spec.frames_per_scene)
     rc = resize_crop_for(spec.native_size, spec.image_size)
     ida = rc.matrix[:3, :3]  # the image-space affine on homogeneous pixels: K' = ida @ K
     ref_inv = np.linalg.inv(scene.rig[0].cam2ego)
+    first_inv = np.linalg.inv(scene.ego2world(0))
     out: dict[str, list] = {k: [] for k in _KEYS}
     for f in range(scene.num_frames):
-        per_cam: dict[str, list] = {k: [] for k in _KEYS}
+        per_cam: dict[str, list] = {k: [] for k in _KEYS if k != "ego_to_first"}
         for c, rig in enumerate(scene.rig):
             view = render_view(scene, f, c)
             h0, w0 = spec.native_size
@@ -116,11 +121,13 @@ def render_sample(spec: PoolSpec, scene_index: int) -> dict[str, np.ndarray]:
             per_cam["labels"].append(_resample_nearest(view.labels, rc))
             per_cam["intrinsic"].append(ida @ rig.intrinsic)
             per_cam["cam_to_ref"].append(ref_inv @ rig.cam2ego)
-        for k in _KEYS:
-            out[k].append(np.stack(per_cam[k]))
+            per_cam["cam_to_ego"].append(rig.cam2ego)
+        for k, v in per_cam.items():
+            out[k].append(np.stack(v))
+        out["ego_to_first"].append(first_inv @ scene.ego2world(f))
     arrays = {k: np.stack(v) for k, v in out.items()}
-    arrays["intrinsic"] = arrays["intrinsic"].astype(np.float32)
-    arrays["cam_to_ref"] = arrays["cam_to_ref"].astype(np.float32)
+    for k in ("intrinsic", "cam_to_ref", "cam_to_ego", "ego_to_first"):
+        arrays[k] = arrays[k].astype(np.float32)
     return arrays
 
 
@@ -194,3 +201,30 @@ def point_maps(depth: np.ndarray, intrinsic: np.ndarray, cam_to_ref: np.ndarray)
     cam = rays * depth[..., None]
     rot, t = cam_to_ref[..., None, None, :3, :3], cam_to_ref[..., None, None, :3, 3]
     return (rot @ cam[..., None])[..., 0] + t
+
+
+def rigid_encoding(pose: np.ndarray) -> np.ndarray:
+    """``[..., 4, 4]`` rigid transforms -> ``[..., 7]``: translation (metres), quaternion ``(w, x, y, z)`` with
+    ``w >= 0``."""
+    flat = pose.reshape(-1, 4, 4).astype(np.float64)
+    quat = np.stack([matrix_to_quat(m[:3, :3]) for m in flat])
+    return np.concatenate([flat[:, :3, 3], quat], axis=-1).reshape(*pose.shape[:-2], 7).astype(np.float32)
+
+
+def temporal_targets(depth: np.ndarray, intrinsic: np.ndarray, cam_to_ego: np.ndarray, ego_to_first: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """DVGT's targets for windows of ``T`` consecutive key frames of one scene.
+
+    Args:
+        depth: ``[B, S, H, W]`` z-depth of the window's last frame; ``intrinsic`` / ``cam_to_ego``: ``[B, S, 3|4, 3|4]``
+            of that frame.
+        ego_to_first: ``[B, T, 4, 4]`` ego poses of the window's frames in the scene's first ego frame.
+
+    Returns:
+        ``points [B, S, H, W, 3]``: the last frame's pixels in the ego frame of the window's *first* frame (DVGT's
+        global point map in the first ego frame; it needs the ego motion, so the cross-frame attention), and
+        ``ego_pose [B, T, 7]``: every frame's ego pose in that frame (:func:`rigid_encoding`; identity at ``t = 0``).
+    """
+    rel = np.linalg.inv(ego_to_first[:, :1].astype(np.float64)) @ ego_to_first  # [B, T, 4, 4]
+    cam_to_first = (rel[:, -1:] @ cam_to_ego).astype(np.float32)  # [B, S, 4, 4]
+    return point_maps(depth, intrinsic, cam_to_first), rigid_encoding(rel)

@@ -31,17 +31,23 @@ from tqdm import tqdm
 from vg3s.data.transforms import photometric_distortion
 from vg3s.fileio import atomic_path, atomic_write_text
 from vg3s.interfaces import VFM
-from vg3s.vfm.pretrain.data import PoolSpec, ensure_pool, load_pool, point_maps, pose_encoding
+from vg3s.vfm.pretrain.data import PoolSpec, ensure_pool, load_pool, point_maps, pose_encoding, temporal_targets
 from vg3s.vfm.pretrain.export import export_backbone
 from vg3s.vfm.pretrain.objectives import make_objective
 from vg3s.weights import RANDOM
 
-__all__ = ["FAMILIES", "DEFAULT_OBJECTIVE", "PretrainConfig", "PretrainResult", "build_backbone", "make_batch",
-           "pretrain"]
+__all__ = ["FAMILIES", "DEFAULT_OBJECTIVE", "RESUMABLE_CHANGES", "BATCH_KEYS", "PretrainConfig", "PretrainResult",
+           "build_backbone", "make_batch", "pretrain"]
 
 #: families that can be pretrained -> dotted path of their builder
-FAMILIES = {"vggt": "vg3s.vfm.vggt:build_vggt", "dinov2": "vg3s.vfm.dinov2:build_dinov2"}
-DEFAULT_OBJECTIVE = {"vggt": "geometry", "dinov2": "semantic"}
+FAMILIES = {"vggt": "vg3s.vfm.vggt:build_vggt", "dggt": "vg3s.vfm.dggt:build_dggt", "dvgt": "vg3s.vfm.dvgt:build_dvgt",
+            "dinov2": "vg3s.vfm.dinov2:build_dinov2", "dinov3": "vg3s.vfm.dinov3:build_dinov3"}
+#: each family's own kind of training: 3D-supervised (VGGT, DGGT), 3D-supervised over frames (DVGT), self-supervised
+#: (DINOv2, DINOv3); ``supervised-2d`` is a control any family can be trained with on request
+DEFAULT_OBJECTIVE = {"vggt": "geometry", "dggt": "geometry", "dvgt": "ego-geometry", "dinov2": "dinov2-ssl",
+                     "dinov3": "dinov3-ssl"}
+#: run-directory settings that may change between the pieces of one resumed run
+RESUMABLE_CHANGES = ("out", "cache_dir", "ckpt_every", "log_every")
 
 
 @dataclass
@@ -58,6 +64,7 @@ class PretrainConfig:
     warmup: float = 0.05  # fraction of steps
     grad_clip: float = 1.0
     grad_weight: float = 0.0  # geometry objective: weight of the confidence-weighted gradient term
+    window: int = 2  # ego-geometry objective: consecutive key frames per sample (DVGT's T)
     precision: str = "float32"  # float32 | bfloat16 (autocast; slower than float32 at the tiny widths on CPU)
     photometric: bool = True
     seed: int = 0
@@ -93,6 +100,7 @@ class PretrainResult:
     steps: int
     history: list[dict[str, float]]
     wall_s: float
+    labels_used: bool
 
 
 def build_backbone(family: str, variant: str, precision: str = "float32") -> VFM:
@@ -102,25 +110,50 @@ def build_backbone(family: str, variant: str, precision: str = "float32") -> VFM
                                                         compute_dtype=precision)
 
 
-def make_batch(pool: dict[str, np.ndarray], idx: np.ndarray, image_size: tuple[int, int],
-               rng: np.random.Generator | None) -> dict[str, torch.Tensor]:
-    """Samples ``idx`` of a pool as tensors (see :mod:`vg3s.vfm.pretrain.objectives` for the keys).
+#: every batch entry :func:`make_batch` can build (an objective asks for a subset: ``Objective.batch_keys``)
+BATCH_KEYS = ("images", "depth", "valid", "labels", "points", "pose", "ego_points", "ego_pose")
 
-    ``rng`` applies the photometric distortion of the occupancy training data per camera; ``None`` skips it.
+
+def make_batch(pool: dict[str, np.ndarray], idx: np.ndarray, image_size: tuple[int, int],
+               rng: np.random.Generator | None, keys: tuple[str, ...] = BATCH_KEYS, frames: int = 1
+               ) -> dict[str, torch.Tensor]:
+    """Samples ``idx`` of a pool as tensors holding exactly ``keys`` (see :mod:`vg3s.vfm.pretrain.objectives`).
+
+    With ``frames = T > 1`` sample ``i`` is the window of key frames ``i - T + 1 .. i`` of one scene (the caller
+    picks ``i`` with at least ``T - 1`` earlier frames in its scene): ``images [B, T, S, 3, H, W]``, the dense
+    targets of the last frame. ``rng`` applies the photometric distortion of the occupancy training data per
+    camera; ``None`` skips it.
     """
-    images = pool["images"][idx].astype(np.float32) / 255.0  # [B, S, H, W, 3]
-    if rng is not None:
-        images = np.stack([[photometric_distortion(im, rng) for im in views] for views in images])
+    unknown = sorted(set(keys) - set(BATCH_KEYS))
+    if unknown:
+        raise ValueError(f"make_batch: unknown batch keys {unknown}; known: {', '.join(BATCH_KEYS)}")
+    window = idx[:, None] + np.arange(1 - frames, 1)  # [B, T]
+    out: dict[str, torch.Tensor] = {}
+    if "images" in keys:
+        images = pool["images"][window].astype(np.float32) / 255.0  # [B, T, S, H, W, 3]
+        if rng is not None:
+            images = np.stack([[[photometric_distortion(im, rng) for im in views] for views in seq] for seq in images])
+        images = np.ascontiguousarray(images.transpose(0, 1, 2, 5, 3, 4))
+        out["images"] = torch.from_numpy(images if frames > 1 else images[:, 0])
     depth = pool["depth"][idx].astype(np.float32)
     k, c2r = pool["intrinsic"][idx], pool["cam_to_ref"][idx]
-    return {
-        "images": torch.from_numpy(np.ascontiguousarray(images.transpose(0, 1, 4, 2, 3))),
-        "depth": torch.from_numpy(depth),
-        "valid": torch.from_numpy(depth > 0),
-        "labels": torch.from_numpy(pool["labels"][idx].astype(np.int64)),
-        "points": torch.from_numpy(point_maps(depth, k, c2r).astype(np.float32)),
-        "pose": torch.from_numpy(pose_encoding(c2r, k, image_size)),
-    }
+    if "depth" in keys:
+        out["depth"] = torch.from_numpy(depth)
+    if "valid" in keys:
+        out["valid"] = torch.from_numpy(depth > 0)
+    if "labels" in keys:
+        out["labels"] = torch.from_numpy(pool["labels"][idx].astype(np.int64))
+    if "points" in keys:
+        out["points"] = torch.from_numpy(point_maps(depth, k, c2r).astype(np.float32))
+    if "pose" in keys:
+        out["pose"] = torch.from_numpy(pose_encoding(c2r, k, image_size))
+    if "ego_points" in keys or "ego_pose" in keys:
+        points, ego = temporal_targets(depth, k, pool["cam_to_ego"][idx], pool["ego_to_first"][window])
+        if "ego_points" in keys:
+            out["ego_points"] = torch.from_numpy(points.astype(np.float32))
+        if "ego_pose" in keys:
+            out["ego_pose"] = torch.from_numpy(ego)
+    return out
 
 
 def _lr_factor(step: int, total: int, warmup: float) -> float:
@@ -153,6 +186,7 @@ class _Checkpointer:
             torch.save(state, tmp)
 
     def load(self, model: torch.nn.Module, opt: torch.optim.Optimizer, cfg: PretrainConfig) -> tuple[int, list]:
+        """Restore a run; a checkpoint of other settings (any but :data:`RESUMABLE_CHANGES`) is refused naming them."""
         if not self.path.is_file():
             raise FileNotFoundError(f"--resume: no checkpoint at {self.path}; run without --resume to start")
         try:
@@ -160,12 +194,12 @@ class _Checkpointer:
         except Exception as e:
             raise RuntimeError(f"--resume: checkpoint {self.path} is corrupt ({type(e).__name__}: {e}); delete "
                                f"it to start over") from e
-        saved = state.get("config", {})
-        for key in ("family", "variant", "objective", "batch_size", "seed", "pool"):
-            if saved.get(key) != _jsonable(asdict(cfg))[key]:
-                raise ValueError(f"--resume: checkpoint {self.path} was trained with {key}={saved.get(key)!r}, "
-                                 f"this run has {key}={_jsonable(asdict(cfg))[key]!r}; use the same settings or a "
-                                 f"new --out")
+        saved, now = state.get("config", {}), _jsonable(asdict(cfg))
+        differ = [f"{k} (checkpoint {saved.get(k)!r}, now {v!r})" for k, v in now.items()
+                  if k not in RESUMABLE_CHANGES and saved.get(k) != v]
+        if differ:
+            raise ValueError(f"--resume: checkpoint {self.path} was trained with other settings: {'; '.join(differ)}. "
+                             f"Resume with the checkpoint's settings, or start a new run in another --out")
         model.load_state_dict(state["model"], strict=True)
         opt.load_state_dict(state["optimizer"])
         return int(state["step"]), list(state["history"])
@@ -200,8 +234,18 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, show_progress: bool = Tr
     n = len(pool["images"])
     torch.manual_seed(cfg.seed)
     vfm = build_backbone(cfg.family, cfg.variant, cfg.precision)
-    model = _Model(vfm, make_objective(cfg.objective, vfm, spec.image_size, cfg.grad_weight))
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    objective = make_objective(cfg.objective, cfg.family, vfm, spec.image_size, grad_weight=cfg.grad_weight,
+                               frames=cfg.window)
+    frames = objective.frames
+    if frames > spec.frames_per_scene:
+        raise ValueError(f"--window {frames} needs at least {frames} key frames per scene, the pool has --frames "
+                         f"{spec.frames_per_scene}")
+    # samples with enough earlier key frames in their scene to end a window of `frames`
+    anchors = np.flatnonzero(np.arange(n) % spec.frames_per_scene >= frames - 1)
+    model = _Model(vfm, objective)
+    # the SSL teachers are part of the model (checkpointed, EMA-updated) but not of the optimizer
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.lr,
+                            weight_decay=cfg.weight_decay)
     ckpt = _Checkpointer(out / "checkpoint.pt")
     step, history = ckpt.load(model, opt, cfg) if resume else (0, [])
     model.train()
@@ -212,11 +256,12 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, show_progress: bool = Tr
     running: dict[str, float] = {}
     try:
         while step < cfg.steps:
-            idx = _batch_indices(step, cfg.batch_size, n, cfg.seed)
-            rng = np.random.default_rng([cfg.seed, step, 1]) if cfg.photometric else None
-            batch = make_batch(pool, idx, spec.image_size, rng)
+            idx = anchors[_batch_indices(step, cfg.batch_size, len(anchors), cfg.seed)]
+            rng = np.random.default_rng([cfg.seed, step, 1]) if cfg.photometric and not objective.augments else None
+            batch = make_batch(pool, idx, spec.image_size, rng, objective.batch_keys, frames)
             for g in opt.param_groups:
                 g["lr"] = cfg.lr * _lr_factor(step, cfg.steps, cfg.warmup)
+            objective.begin_step(step, cfg.steps, cfg.seed)
             losses = model(batch)
             if not torch.isfinite(losses["loss"]):
                 raise FloatingPointError(f"pretraining loss is {losses['loss'].item()} at step {step}; the last "
@@ -224,7 +269,9 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, show_progress: bool = Tr
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            objective.before_update(step, cfg.steps)
             opt.step()
+            objective.after_update(vfm, step, cfg.steps)
             step += 1
             for k, v in losses.items():
                 running[k] = running.get(k, 0.0) + float(v.detach())
@@ -245,8 +292,9 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, show_progress: bool = Tr
     bar.close()
     wall = wall_before + time.perf_counter() - t0
     backbone = export_backbone(vfm, cfg.family, out / f"{cfg.family}-{cfg.variant}-{cfg.objective}.safetensors",
-                               metadata={"objective": cfg.objective, "steps": str(step)})
+                               metadata={"objective": cfg.objective, "steps": str(step),
+                                         "labels_used": str(objective.labels_used).lower()})
     run = {"config": _jsonable(asdict(cfg)), "pool_key": spec.key, "steps": step, "wall_s": round(wall, 1),
-           "history": history, "backbone": backbone.name}
+           "labels_used": objective.labels_used, "history": history, "backbone": backbone.name}
     atomic_write_text(out / "run.json", json.dumps(run, indent=1))
-    return PretrainResult(out, backbone, step, history, wall)
+    return PretrainResult(out, backbone, step, history, wall, objective.labels_used)

@@ -1,9 +1,13 @@
-"""Pretraining objectives: VGGT-style geometry for ``vggt`` / ``dvgt``, 2D semantics for ``dinov2``.
+"""Pretraining objectives with labels: VGGT-style geometry (``vggt``, ``dggt``), DVGT's ego geometry over
+frames (``dvgt``) and the label-supervised 2D control (any family). The self-supervised DINOv2 / DINOv3
+objectives are in :mod:`vg3s.vfm.pretrain.ssl`.
 
-Both take a batch of pretraining samples (see :mod:`vg3s.vfm.pretrain.data`)::
+They take a batch of pretraining samples (see :mod:`vg3s.vfm.pretrain.data`) holding only their
+:attr:`Objective.batch_keys`::
 
-    images [B, S, 3, H, W] in [0, 1]   depth [B, S, H, W] metres (0 = sky)   labels [B, S, H, W] 1..17
-    points [B, S, H, W, 3] metres in the reference camera   pose [B, S, 9]   valid [B, S, H, W] bool
+    images [B, S, 3, H, W] in [0, 1] ([B, T, S, 3, H, W] for ego-geometry)   depth [B, S, H, W] metres (0 = sky)
+    labels [B, S, H, W] 1..17   points [B, S, H, W, 3] metres in the reference camera   pose [B, S, 9]
+    valid [B, S, H, W] bool   ego_points [B, S, H, W, 3] metres in the first frame's ego frame   ego_pose [B, T, 7]
 
 and return a dict of scalar losses with the total under ``"loss"``.
 
@@ -20,18 +24,20 @@ occupancy task is metric, and a frozen VFM should keep metric cues), and the gra
 single-scale and off by default (``grad_weight=0``): at the demo budget it held the depth regression
 back (one-batch overfit, 25 steps: depth MAE 6.3 -> 6.0 m with it, 6.3 -> 5.0 m without).
 Heads: :mod:`vg3s.vfm.pretrain.heads`, with VGGT's activations (depth ``exp``, points ``inv_log``,
-confidence ``1 + exp``).
+confidence ``1 + exp``). DGGT is a VGGT fork fine-tuned on driving data with the same geometry heads, so it
+trains with the same objective.
 
-:class:`SemanticObjective` is the semantic-only contrast: per-pixel cross-entropy over the 16
-classes plus sky of the rendered images, through a dense head on the same layers. It supervises
-what each pixel *is* and nothing about where it is: no depth, no points, no cameras, no cross-view
-term -- a supervised stand-in for DINOv2's self-supervised 2D objective, which needs far more
-data and steps than a CPU budget allows.
+:class:`EgoGeometryObjective` is DVGT-1's: ego-frame point maps and ego poses over ``T`` frames.
+
+:class:`Supervised2DObjective` (``supervised-2d``) is a control, not a family's objective: per-pixel
+cross-entropy over the 16 classes plus sky. It supervises what each pixel *is* with the very classes the
+occupancy is scored on, and nothing about where it is.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -41,8 +47,9 @@ from vg3s.data.nuscenes import SURROUNDOCC_LABELS
 from vg3s.interfaces import VFM, VFMTokens
 from vg3s.vfm.pretrain.heads import CameraHead, DenseHead
 
-__all__ = ["METRIC_SCALE", "CONF_ALPHA", "CAMERA_WEIGHT", "conf_regression", "CameraTokenTap",
-           "GeometryObjective", "SemanticObjective", "OBJECTIVES", "make_objective"]
+__all__ = ["METRIC_SCALE", "CONF_ALPHA", "CAMERA_WEIGHT", "conf_regression", "SpecialTokenTap", "camera_token_tap",
+           "ego_token_tap", "Objective", "pose_l1", "GeometryObjective", "EgoGeometryObjective",
+           "Supervised2DObjective", "objectives", "make_objective"]
 
 #: metres per unit of the regression targets (depth, points, camera translation)
 METRIC_SCALE = 10.0
@@ -86,50 +93,126 @@ def conf_regression(pred: Tensor, gt: Tensor, conf: Tensor, valid: Tensor, alpha
     return reg, grad
 
 
-class CameraTokenTap:
-    """Captures VGGT's last-layer camera token ``cat(frame, global)[:, :, 0]`` -> ``[B, S, 2C]``.
+class SpecialTokenTap:
+    """Captures the last layer's special token (position 0 of every image) of an alternating-attention encoder.
 
-    The VFM returns patch tokens only (special tokens are dropped inside the aggregator), so this
-    reads the outputs of the last ``frame_blocks`` / ``global_blocks`` block through forward hooks:
-    ``[B*S, P, C]`` and ``[B, S*P, C]``, position 0 of each image being its camera token. Works for
-    any encoder with VGGT's attribute names (``vggt``, ``dggt``).
+    The VFM contract returns patch tokens only (special tokens are dropped inside the aggregator), so this
+    reads the outputs of the last block of each named stack through forward hooks and concatenates their
+    position-0 tokens in the given order -> ``[B, T, V, sum C]``. VGGT / DGGT: the camera token of
+    ``cat(frame, global)``, as VGGT's camera head reads ``tokens_list[-1][:, :, 0]``; DVGT-1: the ego-pose token of
+    ``cat(cross_frame, cross_view, intra_view)``, the official concatenation order.
+
+    Args:
+        encoder: the aggregator.
+        stacks: ``(attribute, kind)`` per block stack, ``kind`` as in :mod:`vg3s.vfm.aggregator`
+            (``image`` ``[B*T*V, P, C]``, ``view`` ``[B*T, V*P, C]``, ``time`` ``[B*V, T*P, C]``).
     """
 
-    def __init__(self, encoder: nn.Module) -> None:
-        for name in ("frame_blocks", "global_blocks", "camera_token"):
-            if not hasattr(encoder, name):
-                raise TypeError(f"{type(encoder).__name__} has no {name!r}: the geometry objective's camera head "
-                                f"needs a VGGT-style aggregator (--vfm vggt)")
+    def __init__(self, encoder: nn.Module, stacks: tuple[tuple[str, str], ...]) -> None:
+        missing = [name for name, _ in stacks if not hasattr(encoder, name)]
+        if missing:
+            raise TypeError(f"{type(encoder).__name__} has no {', '.join(map(repr, missing))}: this objective's "
+                            f"pose head needs the matching aggregator (geometry: --vfm vggt or dggt; "
+                            f"ego-geometry: --vfm dvgt)")
+        self.stacks = stacks
         self._out: dict[str, Tensor] = {}
-        self.handles = [encoder.frame_blocks[-1].register_forward_hook(self._hook("frame")),
-                        encoder.global_blocks[-1].register_forward_hook(self._hook("global"))]
+        self.handles = [getattr(encoder, name)[-1].register_forward_hook(self._hook(name)) for name, _ in stacks]
 
     def _hook(self, key: str) -> Callable:
         def save(module: nn.Module, args: tuple, output: Tensor) -> None:
             self._out[key] = output
         return save
 
-    def pop(self, batch: int, views: int) -> Tensor:
-        """The camera tokens of the forward that just ran, ``[B, S, 2C]``."""
-        frame, glob = self._out.pop("frame"), self._out.pop("global")
-        per_image = [x.reshape(batch, views, -1, x.shape[-1])[:, :, 0] for x in (frame, glob)]
-        return torch.cat(per_image, dim=-1)
+    def pop(self, batch: int, frames: int, views: int) -> Tensor:
+        """The special tokens of the forward that just ran, ``[B, T, V, sum C]``."""
+        parts = []
+        for name, kind in self.stacks:
+            x = self._out.pop(name)
+            if kind == "time":
+                x = x.reshape(batch, views, frames, -1, x.shape[-1]).transpose(1, 2)
+            else:
+                x = x.reshape(batch, frames, views, -1, x.shape[-1])
+            parts.append(x[:, :, :, 0])
+        return torch.cat(parts, dim=-1)
 
     def remove(self) -> None:
         for h in self.handles:
             h.remove()
 
 
-class GeometryObjective(nn.Module):
+def camera_token_tap(encoder: nn.Module) -> SpecialTokenTap:
+    """VGGT's camera token ``cat(frame, global)[:, :, 0]`` (``vggt``, ``dggt``)."""
+    return SpecialTokenTap(encoder, (("frame_blocks", "image"), ("global_blocks", "view")))
+
+
+def ego_token_tap(encoder: nn.Module) -> SpecialTokenTap:
+    """DVGT-1's ego-pose token ``cat(cross_frame, cross_view, intra_view)[:, :, 0]``."""
+    return SpecialTokenTap(encoder, (("cross_frame_blocks", "time"), ("cross_view_blocks", "view"),
+                                     ("intra_view_blocks", "image")))
+
+
+class Objective(nn.Module):
+    """A pretraining objective: the heads it trains and what it reads from a batch.
+
+    Attributes:
+        name: the ``--objective`` value (also in the weights' file name and manifest).
+        labels_used: whether any annotation (depth, points, cameras, ego poses, classes) reaches the loss;
+            ``False`` only for the self-supervised objectives, recorded in the manifest.
+        batch_keys: the batch entries :func:`vg3s.vfm.pretrain.loop.make_batch` builds for it -- nothing else
+            is ever put in its batch.
+        frames: key frames per sample (``T``; > 1 only for DVGT's objective).
+        augments: the objective draws its own augmentations (multi-crop), so the loop applies no photometric
+            distortion.
+        families: the VFM families it can train.
+    """
+
+    name: ClassVar[str]
+    labels_used: ClassVar[bool] = True
+    batch_keys: ClassVar[tuple[str, ...]]
+    frames: int = 1
+    augments: ClassVar[bool] = False
+    families: ClassVar[tuple[str, ...]]
+
+    def begin_step(self, step: int, total: int, seed: int) -> None:
+        """Called before the forward of step ``step`` (schedules, per-step randomness)."""
+
+    def before_update(self, step: int, total: int) -> None:
+        """Called between ``backward`` and the optimizer step (e.g. to hold a layer fixed)."""
+
+    def after_update(self, vfm: VFM, step: int, total: int) -> None:
+        """Called after the optimizer step (e.g. the EMA teacher update)."""
+
+
+def pose_l1(pred: Tensor, gt: Tensor) -> tuple[Tensor, Tensor]:
+    """Mean L1 of the translation ``[..., :3]`` and of the quaternion ``[..., 3:7]``, the latter against the
+    nearer of ``q`` / ``-q`` (the same rotation: the back camera sits at the sign flip of the ``w >= 0``
+    convention)."""
+    err = (pred[..., :7] - gt[..., :7]).abs()
+    flipped = (pred[..., 3:7] + gt[..., 3:7]).abs().mean(-1)
+    return err[..., :3].mean(), torch.minimum(err[..., 3:7].mean(-1), flipped).mean()
+
+
+def _point_loss(head: nn.Module, tokens: VFMTokens, gt_points: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+    """Confidence-weighted point-map regression (VGGT's ``inv_log`` points, ``1 + exp`` confidence)."""
+    out = head(tokens).float().movedim(2, -1)  # [B, S, H, W, 4]
+    points = _inv_log(out[..., :3]).flatten(0, 1)
+    return conf_regression(points, (gt_points / METRIC_SCALE).flatten(0, 1), _expp1(out[..., 3]).flatten(0, 1),
+                           valid.flatten(0, 1))
+
+
+class GeometryObjective(Objective):
     """Depth + point maps with confidence and cameras, VGGT-style (see the module docstring)."""
 
     name = "geometry"
+    batch_keys = ("images", "depth", "valid", "points", "pose")
+    families = ("vggt", "dggt")
 
-    def __init__(self, vfm: VFM, image_size: tuple[int, int], width: int = 128, grad_weight: float = 0.0) -> None:
+    def __init__(self, vfm: VFM, image_size: tuple[int, int], width: int = 128, grad_weight: float = 0.0,
+                 **unused: Any) -> None:
         super().__init__()
         spec = vfm.spec(image_size)
         self.grad_weight = float(grad_weight)
-        self.tap = CameraTokenTap(vfm.encoder)
+        self.tap = camera_token_tap(vfm.encoder)
         self.depth_head = DenseHead(spec, 2, width=width)
         self.point_head = DenseHead(spec, 4, width=width)
         self.camera_head = CameraHead(2 * vfm.encoder.embed_dim)
@@ -138,25 +221,18 @@ class GeometryObjective(nn.Module):
         images = batch["images"]
         b, s = images.shape[:2]
         tokens: VFMTokens = vfm(images[:, None])
-        cam_tokens = self.tap.pop(b, s).float()
+        cam_tokens = self.tap.pop(b, 1, s)[:, 0].float()
         depth_out = self.depth_head(tokens).float().movedim(2, -1)  # [B, S, H, W, 2]
-        point_out = self.point_head(tokens).float().movedim(2, -1)  # [B, S, H, W, 4]
         pose = self.camera_head(cam_tokens)
         valid = batch["valid"].flatten(0, 1)
         depth_gt = (batch["depth"] / METRIC_SCALE).flatten(0, 1)[..., None]
-        point_gt = (batch["points"] / METRIC_SCALE).flatten(0, 1)
         depth = torch.exp(depth_out[..., :1].clamp(max=_MAX_LOG)).flatten(0, 1)
-        points = _inv_log(point_out[..., :3]).flatten(0, 1)
         d_reg, d_grad = conf_regression(depth, depth_gt, _expp1(depth_out[..., 1]).flatten(0, 1), valid)
-        p_reg, p_grad = conf_regression(points, point_gt, _expp1(point_out[..., 3]).flatten(0, 1), valid)
+        p_reg, p_grad = _point_loss(self.point_head, tokens, batch["points"], batch["valid"])
         gt_pose = batch["pose"].clone()
         gt_pose[..., :3] = gt_pose[..., :3] / METRIC_SCALE
-        err = (pose - gt_pose).abs()
-        # q and -q are the same rotation: the back camera (yaw ~180 deg) sits at w ~ 0 where the w >= 0
-        # convention flips sign, so compare with the nearer of the two
-        flipped = (pose[..., 3:7] + gt_pose[..., 3:7]).abs().mean(-1)
-        cam_r = torch.minimum(err[..., 3:7].mean(-1), flipped).mean()
-        cam_t, cam_fl = err[..., :3].mean(), err[..., 7:].mean()
+        cam_t, cam_r = pose_l1(pose, gt_pose)
+        cam_fl = (pose[..., 7:] - gt_pose[..., 7:]).abs().mean()
         camera = CAMERA_WEIGHT * (cam_t + cam_r + cam_fl)
         loss = d_reg + p_reg + self.grad_weight * (d_grad + p_grad) + camera
         with torch.no_grad():  # interpretable error: mean absolute depth error in metres on valid pixels
@@ -165,16 +241,62 @@ class GeometryObjective(nn.Module):
                 "depth_mae_m": depth_mae}
 
 
-class SemanticObjective(nn.Module):
-    """Per-pixel semantic segmentation of the rendered images (16 classes + sky); no 3D supervision."""
+class EgoGeometryObjective(Objective):
+    """DVGT-1's objective over ``T >= 2`` key frames: the last frame's point map in the ego frame of the first
+    frame (with confidence) and every frame's ego pose, from ego-pose tokens.
 
-    name = "semantic"
+    DVGT-1 (wzzheng/DVGT) has exactly these two heads (``point_head``, ``ego_pose_head``) and decodes the global
+    point map in the ego coordinate system; the point target moves with the ego motion, which only the
+    cross-frame attention can see, so that attention is trained. The loss is VGGT's confidence-weighted
+    regression for the points and L1 on the translation / quaternion (weight :data:`CAMERA_WEIGHT`) for the ego
+    poses; the pose head reads the last layer's ego-pose token of every view of a frame, averaged over the views.
+    """
+
+    name = "ego-geometry"
+    batch_keys = ("images", "valid", "ego_points", "ego_pose")
+    families = ("dvgt",)
+
+    def __init__(self, vfm: VFM, image_size: tuple[int, int], width: int = 128, frames: int = 2,
+                 **unused: Any) -> None:
+        super().__init__()
+        if frames < 2:
+            raise ValueError(f"the ego-geometry objective trains DVGT's cross-frame attention and needs --window >= 2 "
+                             f"key frames per sample, got {frames}")
+        self.frames = int(frames)
+        self.tap = ego_token_tap(vfm.encoder)
+        self.point_head = DenseHead(vfm.spec(image_size), 4, width=width)
+        self.pose_head = CameraHead(3 * vfm.encoder.embed_dim)
+
+    def forward(self, vfm: VFM, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        images = batch["images"]  # [B, T, S, 3, H, W]
+        b, t, s = images.shape[:3]
+        tokens: VFMTokens = vfm(images)
+        ego = self.pose_head(self.tap.pop(b, t, s).float().mean(2))[..., :7]  # [B, T, 7]
+        gt = batch["ego_pose"].clone()
+        gt[..., :3] = gt[..., :3] / METRIC_SCALE
+        pose_t, pose_r = pose_l1(ego, gt)
+        p_reg, _ = _point_loss(self.point_head, tokens, batch["ego_points"], batch["valid"])
+        pose = CAMERA_WEIGHT * (pose_t + pose_r)
+        return {"loss": p_reg + pose, "point": p_reg, "ego_pose": pose,
+                "ego_t_err_m": pose_t.detach() * METRIC_SCALE}
+
+
+class Supervised2DObjective(Objective):
+    """The label-supervised 2D *control*: per-pixel cross-entropy over the 16 classes + sky; no 3D supervision.
+
+    Not DINOv2's objective (that is :class:`~vg3s.vfm.pretrain.ssl.DINOv2Objective`, which sees no label): it
+    answers another question -- do 3D labels beat 2D labels of the very classes the occupancy is scored on --
+    and its weights are shipped under their own name, never as a family's demo default.
+    """
+
+    name = "supervised-2d"
+    batch_keys = ("images", "labels")
+    families = ("vggt", "dggt", "dvgt", "dinov2", "dinov3")
     # the synthetic world's labels 1..16 and 17 (sky, nothing hit) -> 0..16
     num_classes = SURROUNDOCC_LABELS.num_logits
 
-    def __init__(self, vfm: VFM, image_size: tuple[int, int], width: int = 128, grad_weight: float = 0.0) -> None:
+    def __init__(self, vfm: VFM, image_size: tuple[int, int], width: int = 128, **unused: Any) -> None:
         super().__init__()
-        del grad_weight  # a geometry-only setting, accepted so that both objectives share one signature
         self.seg_head = DenseHead(vfm.spec(image_size), self.num_classes, width=width)
 
     def forward(self, vfm: VFM, batch: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -187,11 +309,20 @@ class SemanticObjective(nn.Module):
         return {"loss": ce, "semantic": ce, "pixel_acc": acc}
 
 
-OBJECTIVES: dict[str, type[nn.Module]] = {"geometry": GeometryObjective, "semantic": SemanticObjective}
+def objectives() -> dict[str, type[Objective]]:
+    """Every objective by name (the self-supervised ones live in :mod:`vg3s.vfm.pretrain.ssl`)."""
+    from vg3s.vfm.pretrain.ssl import DINOv2Objective, DINOv3Objective
+
+    return {o.name: o for o in (GeometryObjective, EgoGeometryObjective, DINOv2Objective, DINOv3Objective,
+                                Supervised2DObjective)}
 
 
-def make_objective(name: str, vfm: VFM, image_size: tuple[int, int], grad_weight: float = 0.0) -> nn.Module:
-    """The objective ``name`` (``geometry`` or ``semantic``) with its heads built for ``vfm``."""
-    if name not in OBJECTIVES:
-        raise ValueError(f"unknown pretraining objective {name!r}; choose one of {', '.join(OBJECTIVES)}")
-    return OBJECTIVES[name](vfm, image_size, grad_weight=grad_weight)
+def make_objective(name: str, family: str, vfm: VFM, image_size: tuple[int, int], **options: Any) -> Objective:
+    """The objective ``name`` with its heads built for ``vfm`` of ``family``; ``options`` are its settings."""
+    table = objectives()
+    if name not in table:
+        raise ValueError(f"unknown pretraining objective {name!r}; choose one of {', '.join(table)}")
+    cls = table[name]
+    if family not in cls.families:
+        raise ValueError(f"--objective {name} cannot train --vfm {family}; it trains {', '.join(cls.families)}")
+    return cls(vfm, image_size, **options)
