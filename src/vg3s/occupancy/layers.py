@@ -19,7 +19,9 @@ def linear_relu_ln(dim: int, in_loops: int, out_loops: int, input_dim: int | Non
     width = dim if input_dim is None else input_dim
     for _ in range(out_loops):
         for _ in range(in_loops):
-            layers += [nn.Linear(width, dim), nn.ReLU(inplace=True)]
+            # not in place: on a linear's [B, J, D] output (a view of its 2-D result) an in-place ReLU makes
+            # autograd rebuild the base (CopySlices + AsStrided backward), ~2x the cost of the ReLU's own backward
+            layers += [nn.Linear(width, dim), nn.ReLU()]
             width = dim
         layers.append(nn.LayerNorm(dim))
     return nn.Sequential(*layers)
@@ -46,16 +48,19 @@ class AnchorEncoder(nn.Module):
         first = [mlp[0] for mlp in self.parts]
         second = [mlp[3] for mlp in self.parts]
         x = F.linear(anchor, torch.block_diag(*(lin.weight for lin in first)), torch.cat([lin.bias for lin in first]))
-        x = self._part_norm(torch.relu(x).unflatten(-1, (len(first), -1)), 2)  # [B, J, 5, D]
+        x = self._part_norm(torch.relu(x), 2)  # [B, J, 5 D]
         w2 = torch.stack([lin.weight for lin in second])  # [5, D, D]
-        x = torch.einsum("bjpi,poi->bjpo", x, w2) + torch.stack([lin.bias for lin in second])
-        return self.output(self._part_norm(torch.relu(x), 5).sum(-2))
+        x = torch.einsum("bjpi,poi->bjpo", x.unflatten(-1, (len(second), -1)), w2) + torch.stack(
+            [lin.bias for lin in second])
+        x = self._part_norm(torch.relu(x).flatten(-2), 5)
+        return self.output(x.unflatten(-1, (len(second), -1)).sum(-2))
 
     def _part_norm(self, x: Tensor, index: int) -> Tensor:
-        """Each part's LayerNorm ``self.parts[p][index]`` on ``x [..., 5, D]``."""
+        """Each part's LayerNorm ``self.parts[p][index]`` on its ``D`` channels of ``x [B, J, 5 D]``: a group norm
+        with one group per part (the same statistics and affine map, in one kernel)."""
         norms = [mlp[index] for mlp in self.parts]
-        x = F.layer_norm(x, x.shape[-1:], eps=norms[0].eps)
-        return x * torch.stack([n.weight for n in norms]) + torch.stack([n.bias for n in norms])
+        weight, bias = torch.cat([n.weight for n in norms]), torch.cat([n.bias for n in norms])
+        return F.group_norm(x.reshape(-1, x.shape[-1]), len(norms), weight, bias, norms[0].eps).view(x.shape)
 
 
 class AsymmetricFFN(nn.Module):
@@ -64,7 +69,7 @@ class AsymmetricFFN(nn.Module):
 
     def __init__(self, dim: int, hidden: int, dropout: float) -> None:
         super().__init__()
-        self.layers = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(inplace=True), Dropout(dropout),
+        self.layers = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), Dropout(dropout),  # ReLU: see linear_relu_ln
                                     nn.Linear(hidden, dim), Dropout(dropout))
 
     def forward(self, x: Tensor) -> Tensor:
