@@ -178,17 +178,17 @@ def koleo(x: Tensor) -> Tensor:
 def sinkhorn_knopp(logits: Tensor, temp: float, iters: int = 3) -> Tensor:
     """Sinkhorn-Knopp teacher targets ``[M, K]`` (each row sums to 1) from teacher logits ``[M, K]`` (fp32).
 
-    The official code exponentiates without a max-subtraction; subtracting the global max is the same
-    after the first normalisation and keeps ``exp`` finite.
+    The official iteration (``Q = exp(z / tau)^T``, ``Q /= sum Q``, then ``iters`` times rows / K and columns / M,
+    finally ``* M``) run in the log domain: the same numbers, but no ``exp`` under- or overflow when the logits
+    span more than ~80 temperatures (the official code has no max-subtraction).
     """
-    z = logits.float() / temp
-    q = torch.exp(z - z.max()).T  # [K, M]
-    k, m = q.shape
-    q = q / q.sum()
+    log_q = (logits.float() / temp).T  # [K, M]
+    k, m = log_q.shape
+    log_q = log_q - torch.logsumexp(log_q.flatten(), 0)
     for _ in range(iters):
-        q = q / q.sum(dim=1, keepdim=True) / k
-        q = q / q.sum(dim=0, keepdim=True) / m
-    return (q * m).T
+        log_q = log_q - torch.logsumexp(log_q, dim=1, keepdim=True) - math.log(k)
+        log_q = log_q - torch.logsumexp(log_q, dim=0, keepdim=True) - math.log(m)
+    return torch.exp(log_q + math.log(m)).T
 
 
 def dino_loss(student: list[Tensor], teacher: list[Tensor], temp: float) -> Tensor:
