@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from vg3s.ops.dropout import Dropout
 
-from .anchors import OPA, ROT, SCALE, XYZ
+from .anchors import OPA, ROT, SCALE, SEM, XYZ
 
 __all__ = ["linear_relu_ln", "AnchorEncoder", "AsymmetricFFN"]
 
@@ -41,26 +39,10 @@ class AnchorEncoder(nn.Module):
         self.output = linear_relu_ln(dim, 1, 2)
 
     def forward(self, anchor: Tensor) -> Tensor:
-        """``[B, J, 11 + C] -> [B, J, D]``: the five part MLPs batched (same values as running each on its slice
-        and summing; one block-diagonal first layer and one batched second layer instead of ten small linears)."""
-        # the parts read consecutive slices (xyz, scale, rotation, opacity, semantics) in anchor order, so their
-        # first linears are one block-diagonal matrix; each part: Linear, ReLU, LN, Linear, ReLU, LN
-        first = [mlp[0] for mlp in self.parts]
-        second = [mlp[3] for mlp in self.parts]
-        x = F.linear(anchor, torch.block_diag(*(lin.weight for lin in first)), torch.cat([lin.bias for lin in first]))
-        x = self._part_norm(torch.relu(x), 2)  # [B, J, 5 D]
-        w2 = torch.stack([lin.weight for lin in second])  # [5, D, D]
-        x = torch.einsum("bjpi,poi->bjpo", x.unflatten(-1, (len(second), -1)), w2) + torch.stack(
-            [lin.bias for lin in second])
-        x = self._part_norm(torch.relu(x).flatten(-2), 5)
-        return self.output(x.unflatten(-1, (len(second), -1)).sum(-2))
-
-    def _part_norm(self, x: Tensor, index: int) -> Tensor:
-        """Each part's LayerNorm ``self.parts[p][index]`` on its ``D`` channels of ``x [B, J, 5 D]``: a group norm
-        with one group per part (the same statistics and affine map, in one kernel)."""
-        norms = [mlp[index] for mlp in self.parts]
-        weight, bias = torch.cat([n.weight for n in norms]), torch.cat([n.bias for n in norms])
-        return F.group_norm(x.reshape(-1, x.shape[-1]), len(norms), weight, bias, norms[0].eps).view(x.shape)
+        # five small MLPs, not one batched one: a block-diagonal first layer, a batched second layer and a group
+        # norm for the per-part LayerNorms measured 2x slower on the CPU (group_norm is 4x five native LNs)
+        embed = sum(mlp(anchor[..., s]) for mlp, s in zip(self.parts, (XYZ, SCALE, ROT, OPA, SEM)))
+        return self.output(embed)
 
 
 class AsymmetricFFN(nn.Module):

@@ -21,8 +21,8 @@
 //
 //   pack:         the weight between nn.Conv3d's layout [C_out, C_in, K] and the kernels' per-offset layouts
 //                 (W[k] as [C_in, C_out], W[K - 1 - k]^T as [C_out, C_in]) and back for the weight gradient.
-//                 A strided 2-D copy in 16 x 16 tiles: the same permutation through torch's generic copy walked
-//                 the source at a stride of K * C_in floats and cost ~10x more at the demo's 64 x 64 x 125.
+//                 A strided 2-D copy in 8 x 8 tiles: the flipped transpose through torch's generic copy walked
+//                 the source at a stride of K * C_in floats and cost 3-5x more at the demo's 64 x 64 x 125.
 
 #include <algorithm>
 #include <cstdint>
@@ -210,15 +210,17 @@ void weight_grad(int cin, int cout, int K, const int64_t* start, const int64_t* 
   });
 }
 
-// dst[c * dst_c + r * dst_r] = src[r * src_r + c * src_c] for r < R, c < C, in 16 x 16 tiles (strides may be negative)
+// dst[c * dst_c + r * dst_r] = src[r * src_r + c * src_c] for r < R, c < C (strides may be negative), in 8 x 8
+// tiles with the inner loop along dst_r (the callers make it the destination's unit stride). The conv layouts'
+// strides are powers of two (K * C_in, C_in * C_out floats): 8 lines of a tile share an L1 set, which 16 overflowed.
 template <typename T>
 void copy_2d(const T* src, int64_t src_r, int64_t src_c, T* dst, int64_t dst_r, int64_t dst_c, int64_t R, int64_t C) {
-  constexpr int64_t kTile = 16;
-  for (int64_t r0 = 0; r0 < R; r0 += kTile)
-    for (int64_t c0 = 0; c0 < C; c0 += kTile) {
+  constexpr int64_t kTile = 8;
+  for (int64_t c0 = 0; c0 < C; c0 += kTile)
+    for (int64_t r0 = 0; r0 < R; r0 += kTile) {
       const int64_t r1 = std::min(R, r0 + kTile), c1 = std::min(C, c0 + kTile);
-      for (int64_t r = r0; r < r1; ++r)
-        for (int64_t c = c0; c < c1; ++c) dst[c * dst_c + r * dst_r] = src[r * src_r + c * src_c];
+      for (int64_t c = c0; c < c1; ++c)
+        for (int64_t r = r0; r < r1; ++r) dst[c * dst_c + r * dst_r] = src[r * src_r + c * src_c];
     }
 }
 
@@ -233,7 +235,7 @@ void pack(int cout, int cin, int K, int mode, const T* w, T* dst) {
     // rows i of w[o] (stride K), columns k read backwards from K - 1
     for (int64_t o = 0; o < O; ++o) copy_2d(w + o * I * KK + (KK - 1), KK, -1, dst + o * I, 1, O * I, I, KK);
   } else {
-    for (int64_t i = 0; i < I; ++i) copy_2d(w + i * O, 1, I * O, dst + i * KK, I * KK, 1, O, KK);
+    for (int64_t i = 0; i < I; ++i) copy_2d(w + i * O, I * O, 1, dst + i * KK, 1, I * KK, KK, O);
   }
 }
 
