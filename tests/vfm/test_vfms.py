@@ -97,7 +97,7 @@ def test_nan_images_are_rejected(family):
 
 
 def test_unknown_variant_lists_choices(family):
-    with pytest.raises(ValueError, match="Choose vfm.variant from: tiny, small"):
+    with pytest.raises(ValueError, match="Choose vfm.variant from: tiny, deep, small"):
         family.build(variant="tinyy")
 
 
