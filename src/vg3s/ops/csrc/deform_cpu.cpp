@@ -75,12 +75,14 @@ void bucket(const int64_t* key, int64_t n, int64_t buckets, std::vector<int64_t>
   for (int64_t i = 0; i < n; ++i) order[fill[key[i]]++] = i;
 }
 
-template <typename T>
+// DG > 0: the channels per group known at compile time (16 at the demo's D = 64, 32 at the paper's D = 128, with
+// G = 4), so the channel loops are whole vectors without a remainder loop; DG = 0: any width
+template <typename T, int DG>
 void forward(const Layout& lay, const T* const* maps, const int64_t* img, const int64_t* gid, const T* uv,
              const T* w, T* out, int nthreads) {
   std::vector<int64_t> start, order;
   bucket(gid, lay.n, lay.rows, start, order);
-  const int D = lay.D, Dg = lay.D / lay.G;
+  const int D = lay.D, Dg = DG > 0 ? DG : lay.D / lay.G;
   run_threads(nthreads, [&](int tid) {
     const int64_t lo = lay.rows * tid / nthreads, hi = lay.rows * (tid + 1) / nthreads;
     std::vector<T> acc(D);
@@ -110,14 +112,14 @@ void forward(const Layout& lay, const T* const* maps, const int64_t* img, const 
   });
 }
 
-template <typename T>
+template <typename T, int DG>
 void backward(const Layout& lay, const T* const* maps, const int64_t* img, const int64_t* gid, const T* uv,
               const T* w, const T* grad_out, T* const* g_maps, T* g_uv, T* g_w, int nthreads) {
   std::vector<int64_t> start, order;
   bucket(img, lay.n, lay.images, start, order);
   // whole images per thread, largest first onto the least-loaded thread
   const std::vector<int> owner = vg3s::assign_largest_first(start.data(), lay.images, nthreads);
-  const int D = lay.D, Dg = lay.D / lay.G;
+  const int D = lay.D, Dg = DG > 0 ? DG : lay.D / lay.G;
   run_threads(nthreads, [&](int tid) {
     for (int64_t im = 0; im < lay.images; ++im) {
       if (owner[im] != tid) continue;
@@ -169,6 +171,18 @@ void backward(const Layout& lay, const T* const* maps, const int64_t* img, const
   });
 }
 
+// the compile-time channel widths of forward / backward, else the generic loops
+template <typename F16, typename F32, typename F>
+void by_group_width(const Layout& lay, F16 f16, F32 f32, F f) {
+  const int dg = lay.D / lay.G;
+  if (dg == 16)
+    f16();
+  else if (dg == 32)
+    f32();
+  else
+    f();
+}
+
 }  // namespace
 
 extern "C" {
@@ -177,14 +191,21 @@ extern "C" {
   void vg3s_deform_forward_##SUFFIX(int64_t n, int L, int G, int D, int64_t rows, int64_t images,             \
                                     const int64_t* hw, const T* const* maps, const int64_t* img,                \
                                     const int64_t* gid, const T* uv, const T* w, T* out, int nthreads) {        \
-    forward<T>(Layout{n, L, G, D, rows, images, hw}, maps, img, gid, uv, w, out, nthreads);                      \
+    const Layout lay{n, L, G, D, rows, images, hw};                                                            \
+    by_group_width(                                                                                         \
+        lay, [&] { forward<T, 16>(lay, maps, img, gid, uv, w, out, nthreads); },                               \
+        [&] { forward<T, 32>(lay, maps, img, gid, uv, w, out, nthreads); },                                    \
+        [&] { forward<T, 0>(lay, maps, img, gid, uv, w, out, nthreads); });                                    \
   }                                                                                                            \
   void vg3s_deform_backward_##SUFFIX(int64_t n, int L, int G, int D, int64_t rows, int64_t images,            \
                                      const int64_t* hw, const T* const* maps, const int64_t* img,               \
                                      const int64_t* gid, const T* uv, const T* w, const T* grad_out,            \
                                      T* const* g_maps, T* g_uv, T* g_w, int nthreads) {                         \
-    backward<T>(Layout{n, L, G, D, rows, images, hw}, maps, img, gid, uv, w, grad_out, g_maps, g_uv, g_w,        \
-                nthreads);                                                                                      \
+    const Layout lay{n, L, G, D, rows, images, hw};                                                            \
+    by_group_width(                                                                                         \
+        lay, [&] { backward<T, 16>(lay, maps, img, gid, uv, w, grad_out, g_maps, g_uv, g_w, nthreads); },      \
+        [&] { backward<T, 32>(lay, maps, img, gid, uv, w, grad_out, g_maps, g_uv, g_w, nthreads); },           \
+        [&] { backward<T, 0>(lay, maps, img, gid, uv, w, grad_out, g_maps, g_uv, g_w, nthreads); });           \
   }
 
 VG3S_DEFINE(f32, float)
