@@ -41,7 +41,7 @@ def test_paper_scale_restores_plugin_defaults():
 def test_command_line_beats_scale_preset():
     cfg = compose(["+vfm=vggt", "+adapter=hgfa", "vfm.variant=small"])
     assert cfg.vfm.variant == "small"
-    assert compose(["+vfm=vggt", "+adapter=hgfa"]).vfm.variant == "tiny"
+    assert compose(["+vfm=vggt", "+adapter=hgfa"]).vfm.variant == "deep"  # the demo default (N = 12)
 
 
 def _chain(e: BaseException) -> str:

@@ -12,6 +12,10 @@ from typing import Any, ClassVar
 _DEMO: dict[str, dict[str, Any]] = {"demo": {"variant": "tiny"}}
 # the families vg3s ships pretrained demo weights for (vg3s/weights, `python -m vg3s pretrain`)
 _DEMO_PRETRAINED: dict[str, dict[str, Any]] = {"demo": {"variant": "tiny", "weights": "demo"}}
+# VGGT, the demo's default VFM: the N = 12 `deep` variant with its shipped 3D-supervised weights, so that HGFA's
+# K = 4 groups fuse 3 layers each (at N = 4 GATF has nothing to fuse); its training step is within 15 % of the
+# `tiny` one (docs/pretraining.md)
+_DEMO_DEEP_PRETRAINED: dict[str, dict[str, Any]] = {"demo": {"variant": "deep", "weights": "demo"}}
 
 
 @dataclass
@@ -22,8 +26,9 @@ class VFMConfigBase:
         weights: path of an official checkpoint (``.pt``, ``.pth`` or ``.safetensors``; for DINOv2 / DINOv3 also a
             transformers ``save_pretrained`` folder); ``"official"`` the variant's official file, downloaded once,
             cached and sha256-verified (``vg3s.vfm.hub``); ``"hf://ORG/REPO[@REV]/FILE"`` or ``"https://..."`` any
-            such file, fetched the same way; ``"demo"`` the small
-            weights vg3s ships for the variant (VGGT / DINOv2 ``tiny``: the demo scale's default); ``None``
+            such file, fetched the same way; ``"demo"`` the small weights vg3s ships for the variant with the
+            family's own objective (the demo scale's default; ``vg3s/weights/manifest.json``), ``"demo:<objective>"``
+            another shipped objective (the ``supervised-2d`` control); ``None``
             keeps the random initialisation and logs a loud warning.
         frozen: keep the VFM frozen (eval mode, no gradients, not in the optimizer). ``False`` fine-tunes it.
         compute_dtype: ``auto`` (default: bf16 on CUDA and on CPUs with native bf16 matrix instructions,
@@ -43,20 +48,20 @@ class VFMConfigBase:
 class VGGTConfig(VFMConfigBase):
     """VGGT aggregator (DINOv2 ViT-L/14-reg4 patch embed + 24 frame/global AA blocks).
 
-    Variants: ``vggt-1b`` (official), ``tiny`` / ``small`` (CPU sizes). ``weights``: VGGT-1B
-    ``model.pt`` / ``model.safetensors``.
+    Variants: ``vggt-1b`` (official), ``tiny`` / ``deep`` / ``small`` (CPU sizes; ``deep`` with its shipped weights
+    is the demo preset's). ``weights``: VGGT-1B ``model.pt`` / ``model.safetensors``.
     """
 
     _target_: str = "vg3s.vfm.vggt.build_vggt"
     variant: str = "vggt-1b"
-    presets: ClassVar[dict[str, dict[str, Any]]] = _DEMO_PRETRAINED
+    presets: ClassVar[dict[str, dict[str, Any]]] = _DEMO_DEEP_PRETRAINED
 
 
 @dataclass
 class DGGTConfig(VFMConfigBase):
     """DGGT: VGGT's architecture with DGGT's checkpoint layout.
 
-    Variants: ``dggt`` (official), ``tiny`` / ``small``. ``weights``: ``model_latest_waymo.pt``.
+    Variants: ``dggt`` (official), ``tiny`` / ``deep`` / ``small``. ``weights``: ``model_latest_waymo.pt``.
     """
 
     _target_: str = "vg3s.vfm.dggt.build_dggt"
@@ -68,7 +73,7 @@ class DGGTConfig(VFMConfigBase):
 class DVGTConfig(VFMConfigBase):
     """DVGT-1 aggregator (DINOv3 ViT-L/16 + intra-view / cross-view / cross-frame blocks).
 
-    Variants: ``dvgt-1`` (official), ``tiny`` / ``small``. ``weights``: ``dvgt1.pt``.
+    Variants: ``dvgt-1`` (official), ``tiny`` / ``deep`` / ``small``. ``weights``: ``dvgt1.pt``.
     """
 
     _target_: str = "vg3s.vfm.dvgt.build_dvgt"
@@ -81,7 +86,7 @@ class DINOv2Config(VFMConfigBase):
     """DINOv2 ViT with registers; one token layer per block.
 
     Variants: ``vits14``, ``vitb14``, ``vitl14``, ``vitg14``, each also ``..._reg`` (4 registers),
-    and ``tiny`` / ``small``. ``weights``: ``dinov2_<arch>14[_reg4]_pretrain.pth``.
+    and ``tiny`` / ``deep`` / ``small``. ``weights``: ``dinov2_<arch>14[_reg4]_pretrain.pth``.
     """
 
     _target_: str = "vg3s.vfm.dinov2.build_dinov2"
@@ -94,7 +99,7 @@ class DINOv3Config(VFMConfigBase):
     """DINOv3 ViT (RoPE, storage tokens, masked K bias); one token layer per block.
 
     Variants: ``vits16``, ``vits16plus``, ``vitb16``, ``vitl16``, ``vitl16plus``, ``vith16plus``,
-    ``vit7b16`` and ``tiny`` / ``small``. ``weights``: ``dinov3_<arch>_pretrain_lvd1689m-<hash>.pth``.
+    ``vit7b16`` and ``tiny`` / ``deep`` / ``small``. ``weights``: ``dinov3_<arch>_pretrain_lvd1689m-<hash>.pth``.
     """
 
     _target_: str = "vg3s.vfm.dinov3.build_dinov3"
