@@ -61,7 +61,7 @@ def test_create_model_equals_a_trained_runs_initial_weights(tmp_path):
 
 def test_create_vfm_and_adapter_and_list_plugins():
     vfm = _quiet(vg3s.create_vfm, "dinov2", preset="demo", frozen=True)
-    assert isinstance(vfm, VFM) and vfm.variant == "tiny" and vfm.frozen
+    assert isinstance(vfm, VFM) and vfm.variant == "deep" and vfm.frozen
     adapter = _quiet(vg3s.create_adapter, "hgfa", vfm, image_size=(28, 56), preset="demo", out_dim=32, groups=2)
     assert isinstance(adapter, Adapter) and adapter.pyramid.num_levels == 2 and adapter.pyramid.dim == 32
     names = {p.name for p in vg3s.list_plugins("vfm")}

@@ -10,11 +10,9 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 _DEMO: dict[str, dict[str, Any]] = {"demo": {"variant": "tiny"}}
-# the families vg3s ships pretrained demo weights for (vg3s/weights, `python -m vg3s pretrain`)
-_DEMO_PRETRAINED: dict[str, dict[str, Any]] = {"demo": {"variant": "tiny", "weights": "demo"}}
-# VGGT, the demo's default VFM: the N = 12 `deep` variant with its shipped 3D-supervised weights, so that HGFA's
-# K = 4 groups fuse 3 layers each (at N = 4 GATF has nothing to fuse); its training step is within 15 % of the
-# `tiny` one (docs/pretraining.md)
+# VGGT (the demo's default VFM) and DINOv2: the N = 12 `deep` variants with their shipped weights (3D-supervised,
+# self-supervised), so that HGFA's K = 4 groups fuse 3 layers each (at N = 4 GATF has nothing to fuse); the VGGT
+# demo training step is within 15 % of the `tiny` one (docs/pretraining.md)
 _DEMO_DEEP_PRETRAINED: dict[str, dict[str, Any]] = {"demo": {"variant": "deep", "weights": "demo"}}
 
 
@@ -91,7 +89,7 @@ class DINOv2Config(VFMConfigBase):
 
     _target_: str = "vg3s.vfm.dinov2.build_dinov2"
     variant: str = "vitl14_reg"
-    presets: ClassVar[dict[str, dict[str, Any]]] = _DEMO_PRETRAINED
+    presets: ClassVar[dict[str, dict[str, Any]]] = _DEMO_DEEP_PRETRAINED
 
 
 @dataclass
