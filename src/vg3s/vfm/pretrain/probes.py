@@ -169,6 +169,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         spec = probe_spec(args.scenes)  # 112 x 224: a multiple of both patch sizes (14, 16)
         pool = load_pool(ensure_pool(spec, args.cache_dir, show_progress=False), spec)
         entries = [e for e in W.manifest()["weights"] if e["family"] == family and e["variant"] == args.variant]
+        torch.manual_seed(0)  # the random-init control is the same network on every run
         candidates = [("random init", "-", "-", build_backbone(family, args.variant))]
         module, fn = FAMILIES[family].split(":")
         build = getattr(importlib.import_module(module), fn)
