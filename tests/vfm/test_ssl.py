@@ -284,3 +284,31 @@ def test_probe_cli_prints_a_row_per_weights_and_a_random_control(capsys, cache):
     table = capsys.readouterr().out
     assert table.count("random init") == 2 and "vggt-tiny-geometry.safetensors" in table
     assert "dinov2-tiny-supervised-2d.safetensors | supervised-2d | yes" in table
+
+
+def test_ssl_resume_matches_an_uninterrupted_run(tmp_path, cache, monkeypatch):
+    """The EMA teacher, the centres and the Gram teacher (taken at step 2 of 4) are part of the checkpoint and every
+    crop / mask is drawn from (seed, step): an interrupted DINOv3 run resumes exactly."""
+    from vg3s.vfm.loading import read_state_dict
+
+    args = ["--vfm", "dinov3", "--steps", "4", "--ckpt-every", "1", "--cache-dir", str(cache), *SMALL]
+    assert cli.main([*args, "--out", str(tmp_path / "straight")]) == 0
+    real, calls = loop.make_batch, {"n": 0}
+
+    def interrupt_at_step_3(*a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return real(*a, **kw)
+
+    monkeypatch.setattr(loop, "make_batch", interrupt_at_step_3)
+    assert cli.main([*args, "--out", str(tmp_path / "resumed")]) == 130
+    monkeypatch.setattr(loop, "make_batch", real)
+    assert cli.main([*args, "--out", str(tmp_path / "resumed"), "--resume"]) == 0
+    a = read_state_dict(tmp_path / "straight" / "dinov3-tiny-dinov3-ssl.safetensors")
+    b = read_state_dict(tmp_path / "resumed" / "dinov3-tiny-dinov3-ssl.safetensors")
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    hist = [json.loads((tmp_path / d / "run.json").read_text())["history"] for d in ("straight", "resumed")]
+    assert [h["gram"] for h in hist[0]] == pytest.approx([h["gram"] for h in hist[1]])
+    assert hist[0][-1]["gram"] > 0  # the Gram phase ran
