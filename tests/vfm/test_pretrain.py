@@ -8,6 +8,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from vfm_helpers import interrupted
 
 from vg3s import weights as W
 from vg3s.data.render import render_view
@@ -174,15 +175,8 @@ def test_resume_after_interrupt_matches_an_uninterrupted_run(tmp_path, cache, mo
     straight = tmp_path / "straight"
     assert cli.main([*args, "--out", str(straight)]) == 0
 
-    real, calls = loop.make_batch, {"n": 0}
-
-    def interrupt_at_step_2(*a, **kw):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return real(*a, **kw)
-
-    monkeypatch.setattr(loop, "make_batch", interrupt_at_step_2)
+    real = loop.make_batch
+    monkeypatch.setattr(loop, "make_batch", interrupted(real, at_call=3))  # Ctrl-C at step 2
     resumed = tmp_path / "resumed"
     assert cli.main([*args, "--out", str(resumed)]) == 130
     assert torch.load(resumed / "checkpoint.pt", weights_only=True)["step"] == 2

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from vfm_helpers import interrupted
 
 from vg3s.data.render import render_view
 from vg3s.data.world import generate_scene
@@ -293,15 +294,8 @@ def test_ssl_resume_matches_an_uninterrupted_run(tmp_path, cache, monkeypatch):
 
     args = ["--vfm", "dinov3", "--steps", "4", "--ckpt-every", "1", "--cache-dir", str(cache), *SMALL]
     assert cli.main([*args, "--out", str(tmp_path / "straight")]) == 0
-    real, calls = loop.make_batch, {"n": 0}
-
-    def interrupt_at_step_3(*a, **kw):
-        calls["n"] += 1
-        if calls["n"] == 4:
-            raise KeyboardInterrupt
-        return real(*a, **kw)
-
-    monkeypatch.setattr(loop, "make_batch", interrupt_at_step_3)
+    real = loop.make_batch
+    monkeypatch.setattr(loop, "make_batch", interrupted(real, at_call=4))  # Ctrl-C at step 3
     assert cli.main([*args, "--out", str(tmp_path / "resumed")]) == 130
     monkeypatch.setattr(loop, "make_batch", real)
     assert cli.main([*args, "--out", str(tmp_path / "resumed"), "--resume"]) == 0

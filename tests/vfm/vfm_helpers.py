@@ -67,3 +67,16 @@ def official_state(model: torch.nn.Module, family: Family) -> dict[str, torch.Te
     for k in family.head_keys:
         state[k] = torch.randn(8)
     return state
+
+
+def interrupted(fn: Any, at_call: int) -> Any:
+    """``fn`` that raises ``KeyboardInterrupt`` (a Ctrl-C) on its ``at_call``-th call instead of running."""
+    calls = {"n": 0}
+
+    def wrapper(*a: Any, **kw: Any) -> Any:
+        calls["n"] += 1
+        if calls["n"] == at_call:
+            raise KeyboardInterrupt
+        return fn(*a, **kw)
+
+    return wrapper
