@@ -10,9 +10,9 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 _DEMO: dict[str, dict[str, Any]] = {"demo": {"variant": "tiny"}}
-# VGGT (the demo's default VFM) and DINOv2: the N = 12 `deep` variants with their shipped weights (3D-supervised,
-# self-supervised), so that HGFA's K = 4 groups fuse 3 layers each (at N = 4 GATF has nothing to fuse); the VGGT
-# demo training step is within 15 % of the `tiny` one (docs/pretraining.md)
+# VGGT (the demo's default VFM), DVGT and DINOv2: the N = 12 `deep` variants with their shipped weights
+# (3D-supervised, over frames, self-supervised), so that HGFA's K = 4 groups fuse 3 layers each (at N = 4 GATF has
+# nothing to fuse); the VGGT demo training step is within 15 % of the `tiny` one (docs/pretraining.md)
 _DEMO_DEEP_PRETRAINED: dict[str, dict[str, Any]] = {"demo": {"variant": "deep", "weights": "demo"}}
 
 
@@ -76,7 +76,7 @@ class DVGTConfig(VFMConfigBase):
 
     _target_: str = "vg3s.vfm.dvgt.build_dvgt"
     variant: str = "dvgt-1"
-    presets: ClassVar[dict[str, dict[str, Any]]] = _DEMO
+    presets: ClassVar[dict[str, dict[str, Any]]] = _DEMO_DEEP_PRETRAINED
 
 
 @dataclass
