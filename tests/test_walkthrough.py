@@ -85,6 +85,7 @@ meanpool = vg3s_meanpool.config:MeanPoolConfig
 
 #: two training steps of the demo pipeline on a few tiny synthetic samples (cf. tests/report/test_experiments.py)
 TINY = [
+    "vfm.variant=tiny",  # the demo preset's VGGT is the N = 12 deep one; the sweep is about the adapters
     "data.synthetic.num_train=2", "data.synthetic.num_val=1", "data.synthetic.frames_per_scene=1",
     "data.synthetic.native_size=[56,112]", "data.image_size=[28,56]",
     "data.grid.pc_range=[-20,-20,-4,20,20,4]", "data.grid.voxel_size=2.0",

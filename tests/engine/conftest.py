@@ -8,7 +8,7 @@ import pytest
 
 #: frozen tiny VGGT + small HGFA + a 48-Gaussian one-block decoder on a 20 x 20 x 4 grid, 28 x 56 images
 TINY = [
-    "+vfm=vggt", "+adapter=hgfa",
+    "+vfm=vggt", "+adapter=hgfa", "vfm.variant=tiny",  # the demo preset's VGGT is the N = 12 deep one
     "data.synthetic.num_train=2", "data.synthetic.num_val=2", "data.synthetic.frames_per_scene=2",
     "data.synthetic.native_size=[56,112]", "data.image_size=[28,56]",
     "data.grid.pc_range=[-20,-20,-4,20,20,4]", "data.grid.voxel_size=2.0",
