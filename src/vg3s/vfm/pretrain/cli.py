@@ -23,7 +23,7 @@ import torch
 from vg3s.vfm.pretrain.data import PRETRAIN_SEED, PoolSpec
 from vg3s.vfm.pretrain.export import ship
 from vg3s.vfm.pretrain.loop import DEFAULT_OBJECTIVE, FAMILIES, PretrainConfig, pretrain
-from vg3s.vfm.pretrain.objectives import objectives
+from vg3s.vfm.pretrain.registry import objectives
 from vg3s.weights import WEIGHTS_DIR
 
 __all__ = ["parser", "main"]

@@ -33,7 +33,7 @@ from vg3s.fileio import atomic_path, atomic_write_text
 from vg3s.interfaces import VFM
 from vg3s.vfm.pretrain.data import PoolSpec, ensure_pool, load_pool, point_maps, pose_encoding, temporal_targets
 from vg3s.vfm.pretrain.export import export_backbone
-from vg3s.vfm.pretrain.objectives import make_objective
+from vg3s.vfm.pretrain.registry import make_objective
 from vg3s.weights import RANDOM
 
 __all__ = ["FAMILIES", "DEFAULT_OBJECTIVE", "RESUMABLE_CHANGES", "BATCH_KEYS", "PretrainConfig", "PretrainResult",

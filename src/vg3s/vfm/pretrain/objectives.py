@@ -49,7 +49,7 @@ from vg3s.vfm.pretrain.heads import CameraHead, DenseHead
 
 __all__ = ["METRIC_SCALE", "CONF_ALPHA", "CAMERA_WEIGHT", "conf_regression", "SpecialTokenTap", "camera_token_tap",
            "ego_token_tap", "Objective", "pose_l1", "GeometryObjective", "EgoGeometryObjective",
-           "Supervised2DObjective", "objectives", "make_objective"]
+           "Supervised2DObjective"]
 
 #: metres per unit of the regression targets (depth, points, camera translation)
 METRIC_SCALE = 10.0
@@ -307,22 +307,3 @@ class Supervised2DObjective(Objective):
         with torch.no_grad():
             acc = (logits.argmax(1) == target).float().mean()
         return {"loss": ce, "semantic": ce, "pixel_acc": acc}
-
-
-def objectives() -> dict[str, type[Objective]]:
-    """Every objective by name (the self-supervised ones live in :mod:`vg3s.vfm.pretrain.ssl`)."""
-    from vg3s.vfm.pretrain.ssl import DINOv2Objective, DINOv3Objective
-
-    return {o.name: o for o in (GeometryObjective, EgoGeometryObjective, DINOv2Objective, DINOv3Objective,
-                                Supervised2DObjective)}
-
-
-def make_objective(name: str, family: str, vfm: VFM, image_size: tuple[int, int], **options: Any) -> Objective:
-    """The objective ``name`` with its heads built for ``vfm`` of ``family``; ``options`` are its settings."""
-    table = objectives()
-    if name not in table:
-        raise ValueError(f"unknown pretraining objective {name!r}; choose one of {', '.join(table)}")
-    cls = table[name]
-    if family not in cls.families:
-        raise ValueError(f"--objective {name} cannot train --vfm {family}; it trains {', '.join(cls.families)}")
-    return cls(vfm, image_size, **options)
