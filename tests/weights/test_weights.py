@@ -85,11 +85,12 @@ def test_a_damaged_or_missing_file_is_refused(tmp_path):
 def _demo_preset(family: str) -> dict:
     from vg3s.vfm import configs
 
-    cls = {"vggt": configs.VGGTConfig, "dvgt": configs.DVGTConfig, "dinov2": configs.DINOv2Config}[family]
+    cls = {"vggt": configs.VGGTConfig, "dvgt": configs.DVGTConfig, "dinov2": configs.DINOv2Config,
+           "dinov3": configs.DINOv3Config}[family]
     return cls.presets.get("demo", {})
 
 
-@pytest.mark.parametrize("family", ["vggt", "dvgt", "dinov2"])
+@pytest.mark.parametrize("family", ["vggt", "dvgt", "dinov2", "dinov3"])
 def test_demo_scale_builds_the_shipped_weights_by_default(family):
     """``+vfm=<family>`` at demo scale, no ``vfm.weights``: the family's own shipped file (never a control such as
     supervised-2d), or the random-init warning when none is shipped for the demo variant; ``vfm.weights=null``:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 _DEMO: dict[str, dict[str, Any]] = {"demo": {"variant": "tiny"}}
-# VGGT (the demo's default VFM), DVGT and DINOv2: the N = 12 `deep` variants with their shipped weights
+# VGGT (the demo's default VFM), DVGT, DINOv2 and DINOv3: the N = 12 `deep` variants with their shipped weights
 # (3D-supervised, over frames, self-supervised), so that HGFA's K = 4 groups fuse 3 layers each (at N = 4 GATF has
 # nothing to fuse); the VGGT demo training step is within 15 % of the `tiny` one (docs/pretraining.md)
 _DEMO_DEEP_PRETRAINED: dict[str, dict[str, Any]] = {"demo": {"variant": "deep", "weights": "demo"}}
@@ -102,7 +102,7 @@ class DINOv3Config(VFMConfigBase):
 
     _target_: str = "vg3s.vfm.dinov3.build_dinov3"
     variant: str = "vitl16"
-    presets: ClassVar[dict[str, dict[str, Any]]] = _DEMO
+    presets: ClassVar[dict[str, dict[str, Any]]] = _DEMO_DEEP_PRETRAINED
 
 
 @dataclass
