@@ -18,10 +18,10 @@ TINY_DATA = ["data.synthetic.num_train=1", "data.synthetic.num_val=1", "data.syn
 
 
 def test_probe_reports_token_layout(tmp_path, capsys):
-    rc = main(["+vfm=vggt", f"data.synthetic.cache_dir={tmp_path}", *TINY_DATA])
+    rc = main(["+vfm=vggt", "vfm.variant=tiny", f"data.synthetic.cache_dir={tmp_path}", *TINY_DATA])
     out = capsys.readouterr().out
     assert rc == 0
-    assert "images [1, 1, 6, 3, 28, 56]" in out and "N = 4 layers" in out
+    assert "images [1, 1, 6, 3, 28, 56]" in out and "N = 4 layers" in out and "VGGT (tiny)" in out
     assert "grid 2x4 (L = 2*4 = 8, ok)" in out and "D = 128" in out and "matches" in out
 
 
