@@ -40,8 +40,9 @@ def test_occ3d_layout_trains_evaluates_with_the_camera_mask_and_rayiou(tmp_path)
     assert "rayiou" not in m["baselines"]["all_empty"] and m["baselines"]["all_empty"]["sc_iou"] == 0.0
     table = (tmp_path / "run" / "table.md").read_text()
     assert table.startswith("| Method | SC IoU | SSC mIoU | RayIoU | others | barrier |")
+    # the PLYs and the viewer are tests/viz's: here the 200 x 200 x 16 grid would only make their files
     ev = _run(["data=occ3d_nuscenes", f"data.root={root}", "data.image_size=[28,56]", "task=predict",
-               f"ckpt={tmp_path / 'run'}"], tmp_path / "pred")
+               "predict.ply=false", "predict.viewer=false", f"ckpt={tmp_path / 'run'}"], tmp_path / "pred")
     (pred,) = ev["predictions"]
     rows = np.load(pred)
     assert rows.shape[1] == 4 and rows[:, 3].max() < 17  # Occ3D ids, free (17) not stored
@@ -54,7 +55,8 @@ def test_kitti360_layout_runs_with_one_camera_and_writes_sscbench_ids(tmp_path):
     assert m["status"] == "ok" and m["dataset"] == "kitti360_sscbench" and m["image_size"] == [28, 98]
     assert len(m["per_class_iou"]) == 18 and "car" in m["per_class_iou"] and "empty" not in m["per_class_iou"]
     assert "rayiou" not in m
-    ev = _run([*common, "task=predict", f"ckpt={tmp_path / 'run'}"], tmp_path / "pred")
+    ev = _run([*common, "task=predict", "predict.ply=false", "predict.viewer=false", f"ckpt={tmp_path / 'run'}"],
+              tmp_path / "pred")
     (pred,) = ev["predictions"]
     assert Path(pred).name.startswith("2013_05_28_drive_")  # the sample token's '/' is not a directory
     rows = np.load(pred)
