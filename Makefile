@@ -2,6 +2,7 @@
 #   make demo   set up, then train + evaluate the demo pipeline on the built-in synthetic data
 #   make test   set up, then run ruff and the whole test suite
 #   make bench-gpu  on a machine with one CUDA GPU: the gpu tests, then the ops / VFM / step timings
+#   (benchmarks/bench_step_ab.py compares two source trees: run it by hand, see its docstring)
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -30,7 +31,7 @@ test: lint
 	$(PY) -m pytest -q tests plugins/vg3s-example/tests
 
 bench: setup
-	for b in $(filter-out benchmarks/bench_gpu.py,$(wildcard benchmarks/bench_*.py)); do $(PY) $$b || exit 1; done
+	for b in $(filter-out benchmarks/bench_gpu.py benchmarks/bench_step_ab.py,$(wildcard benchmarks/bench_*.py)); do $(PY) $$b || exit 1; done
 
 # on a GPU machine: the PyPI torch wheel for Linux is the CUDA build (and `.[dev]` brings triton); writes bench_gpu.json
 bench-gpu: setup
