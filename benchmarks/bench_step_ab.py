@@ -30,7 +30,8 @@ import tempfile
 import time
 from pathlib import Path
 
-# the child: build the demo trainer from the tree on PYTHONPATH, time (or count) its steps
+# the child (run in the tree's root): the demo trainer built by that tree's own bench_train._trainer from the tree
+# on PYTHONPATH, then its steps timed (or counted)
 _CHILD = r"""
 import json, os, subprocess, sys, time
 from pathlib import Path
@@ -39,14 +40,10 @@ threads, warmup, steps, run_dir, count = int(sys.argv[1]), int(sys.argv[2]), int
 overrides = sys.argv[6:]
 torch.set_num_threads(threads)
 torch.manual_seed(0)
+sys.path.insert(0, "benchmarks")
+from bench_train import _trainer
 from vg3s.data import collate_batch
-from vg3s.engine.distributed import DistInfo
-from vg3s.engine.tasks import setup_pipeline
-from vg3s.engine.trainer import Trainer
-from vg3s.registry.compose import compose
-cfg = compose(["+vfm=vggt", "+adapter=hgfa", *overrides, f"run_dir={run_dir}"])
-pipe = setup_pipeline(cfg, DistInfo(), torch.device("cpu"))
-trainer = Trainer(cfg, pipe.model, pipe.train_ds, Path(run_dir), DistInfo(), torch.device("cpu"))
+_, pipe, trainer = _trainer(["+vfm=vggt", "+adapter=hgfa", *overrides], Path(run_dir))
 batches = [collate_batch([pipe.train_ds[i % len(pipe.train_ds)]]) for i in range(warmup + steps)]
 for b in batches[:warmup]:
     trainer.train_step(b).tolist()
