@@ -4,9 +4,11 @@
 #   ... seeds=3 (or seed=0,1,2): 3 seeds per row; the report compares each row with the ResNet-101 baseline row (Welch)
 defaults:
   - /pipeline: vggt_hgfa
+preset:
+  schedule: table   # at preset=demo: 288 steps, one evaluation (TrainConfig.presets["demo/table"])
 report:
   table: table2
-  row: ${hydra:runtime.choices.vfm}
+  row: ${hydra:runtime.choices.vfm}${report.row_suffix}   # a control pipeline adds _random / _sup2d
 hydra:
   sweeper:
     params:

@@ -5,6 +5,8 @@
 defaults:
   - /vfm: vggt
   - /adapter: hgfa
+preset:
+  schedule: table   # at preset=demo: 288 steps, one evaluation (TrainConfig.presets["demo/table"])
 report:
   table: table5
   row: K=${adapter.groups}

@@ -6,3 +6,5 @@ defaults:
   - /adapter: hgfa
 vfm:
   weights: demo:supervised-2d
+report:
+  row_suffix: _sup2d   # its own Table 2 row, beside the family's

@@ -5,3 +5,5 @@ defaults:
   - /adapter: hgfa
 vfm:
   weights: random    # random on purpose (vg3s.weights.RANDOM): no "randomly initialised" warning
+report:
+  row_suffix: _random   # its own Table 2 row, beside the family's

@@ -20,9 +20,9 @@ TINY = [
     "decoder.ffn_dim=64", "decoder.depth_bins=16", "train.max_steps=2", "train.warmup_iters=1",
     "train.log_every=1", "train.tensorboard=false", "predict.num_samples=1",
 ]
-# K = 3 and 6 must divide the VFM depth: small has N = 12; two of the mini-study's three seeds (a command-line sweep
-# of a key replaces the preset's)
-EXTRA = {"table5": ["vfm.variant=small"], "ministudy": ["seed=0,1"]}
+# two of the mini-study's three seeds (a command-line sweep of a key replaces the preset's); Table 5 needs nothing:
+# the demo's deep VFMs (N = 12) take K = 1, 3, 4 and 6
+EXTRA = {"ministudy": ["seed=0,1"]}
 
 
 @pytest.mark.slow
@@ -65,3 +65,35 @@ def test_slurm_launcher_preset_composes_for_a_gpu_cluster():
     assert launcher._target_.endswith("submitit_launcher.SlurmLauncher")
     assert (launcher.partition, launcher.gpus_per_node, launcher.tasks_per_node) == ("gpu", 1, 1)
     assert launcher.submitit_folder.endswith("/.submitit/%j") and cfg.preset.name == "paper"
+
+
+@pytest.mark.parametrize("table", ["table2", "table3", "table4", "table5"])
+def test_the_tables_train_their_demo_schedule_and_the_paper_preset_its_own(table):
+    from vg3s.engine.configs import TrainConfig
+    from vg3s.registry.compose import compose
+
+    demo = compose([f"+experiment={table}"]).train
+    assert (demo.epochs, demo.eval_every, demo.ckpt_every) == (3, 288, 288)
+    assert demo.lr == TrainConfig.presets["demo"]["lr"]  # the rest of the demo preset stays
+    paper = compose([f"+experiment={table}", "preset=paper"]).train
+    assert (paper.epochs, paper.eval_every) == (TrainConfig.epochs, TrainConfig.eval_every)
+    assert compose(["+vfm=vggt", "+adapter=hgfa"]).train.epochs == TrainConfig.presets["demo"]["epochs"]
+
+
+def test_table2_with_controls_gives_every_control_its_own_row():
+    from omegaconf import OmegaConf
+
+    from vg3s.registry.compose import compose, conf_dir
+
+    params = OmegaConf.load(conf_dir() / "experiment" / "table2_controls.yaml").hydra.sweeper.params
+    pipelines = str(params.pipeline).split(",")
+    rows = {}
+    for p in pipelines:
+        cfg = compose(["+experiment=table2_controls", f"pipeline={p}"])
+        rows[p] = (cfg.report.table, cfg.report.row)
+    assert {t for t, _ in rows.values()} == {"table2"}
+    assert len({r for _, r in rows.values()}) == len(pipelines) == 9  # no two pipelines share a row
+    assert [rows[p][1] for p in ("gaussianformer2", "vggt_hgfa", "vggt_random_hgfa", "dinov2_random_hgfa",
+                                 "dinov2_sup2d_hgfa")] == ["resnet101", "vggt", "vggt_random", "dinov2_random",
+                                                           "dinov2_sup2d"]
+    assert {r.key for r in TABLES["table2"].rows} <= {r for _, r in rows.values()}  # the paper's six are there

@@ -93,6 +93,10 @@ class TrainConfig(Node):
         # checkpoints at steps 160, 320 and 480
         "demo": {"epochs": 5, "lr": 2.0e-3, "warmup_iters": 30, "eval_every": 160, "ckpt_every": 160,
                  "log_every": 10},
+        # the tables' demo schedule (preset.schedule=table, set by +experiment=table*): 96 samples x 3 epochs =
+        # 288 steps, one evaluation (the final one) and one checkpoint, so a 3-seed table fits 2 cores in
+        # <= 75 min (benchmarks/RESULTS.md, "Paper tables at demo scale"); the rest as the demo
+        "demo/table": {"epochs": 3, "eval_every": 288, "ckpt_every": 288},
     }
 
     def problems(self) -> list[str]:
@@ -266,9 +270,14 @@ class PresetConfig(Node):
 
     Attributes:
         name: ``paper`` (every component's own defaults) or ``demo`` (CPU-sized; the default run).
+        schedule: a named schedule within the preset: a component's ``presets["<name>/<schedule>"]`` values come
+            before its ``presets[name]``. The ``+experiment=`` tables set ``table``: at the demo preset the shorter
+            schedule that fits a whole 3-seed table on 2 cores (:class:`TrainConfig`); the paper preset has no
+            ``paper/table`` values, so its tables train the paper's schedule.
     """
 
     name: str = "paper"
+    schedule: str | None = None
 
 
 @dataclass
@@ -286,11 +295,15 @@ class ReportConfig(Node):
             (``hgfa``, ``K=4``, ``adapter=hgfa``) or, in an ad-hoc sweep, the swept value alone (``hgfa``);
             ``None``: the paper table's reference row (Table 2: the ResNet baseline, 3 and 4: HGFA, 5: K = 4), in
             an ad-hoc sweep the first row.
+        row_suffix: appended to a table's row key by a control pipeline (``vggt_random_hgfa`` sets ``_random``),
+            so that a control stands beside its family's row instead of merging with it (Table 2's ``vggt`` and
+            ``vggt_random``).
     """
 
     table: str | None = None
     row: str | None = None
     reference: str | None = None
+    row_suffix: str = ""
 
 
 _DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?|mps|xpu(:\d+)?")

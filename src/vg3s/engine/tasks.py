@@ -141,11 +141,13 @@ def train_task(cfg: DictConfig, run_dir: Path, dist: DistInfo, device: torch.dev
     val = _val_loader(cfg, pipe.val_ds, dist, device)
     trainer = Trainer(cfg, pipe.model, pipe.train_ds, run_dir, dist, device, writer=writer,
                       evaluate=lambda m: evaluate_model(m, val, device, str(cfg.train.precision), int(cfg.seed)))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         status = trainer.fit(resume=cfg.resume)
     finally:
         record["timings"]["train_s"] = time.perf_counter() - t0
+        # CPU seconds of every thread: with the wall time, how much a loaded host stretched the run
+        record["timings"]["train_cpu_s"] = time.process_time() - c0
         record.update(_train_summary(trainer))
         if writer is not None:
             writer.close()

@@ -67,9 +67,13 @@ def import_path(path: str) -> Any:
 
 def _preset_value(class_path: str, key: str, *, _root_: DictConfig) -> Any:
     cls = import_path(class_path)
-    preset = getattr(cls, "presets", {}).get(OmegaConf.select(_root_, "preset.name", default=None), {})
-    if key in preset:
-        return preset[key]
+    presets = getattr(cls, "presets", {})
+    name = OmegaConf.select(_root_, "preset.name", default=None)
+    schedule = OmegaConf.select(_root_, "preset.schedule", default=None)
+    # a named schedule's values first (preset.schedule=table: presets["demo/table"]), then the preset's own
+    for preset in (presets.get(f"{name}/{schedule}", {}) if schedule else {}, presets.get(name, {})):
+        if key in preset:
+            return preset[key]
     f = {f.name: f for f in dataclasses.fields(cls)}[key]
     if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
         return f.default_factory()  # type: ignore[misc]
