@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -251,3 +252,15 @@ def test_report_subcommand_on_an_adhoc_sweep(adhoc):
     out = _report(str(adhoc), "--reference", "adapter=meanpool")
     assert out.returncode == 0, out.stderr
     assert "reference row **adapter=meanpool**" in out.stdout and (adhoc / "table.csv").is_file()
+
+
+@pytest.mark.parametrize(("effect", "n"), [(0.5, 64), (0.8, 26), (1.0, 17), (2.0, 6)])
+def test_seeds_needed_matches_the_published_power_table(effect, n):
+    """Cohen's (1988) two-sample table, two-sided 5 %, power 0.8: d = 0.5 -> 64, 0.8 -> 26, 1.0 -> 17 per group
+    (and 6 at d = 2, the exact noncentral-t value); the same from the two standard deviations that pool to 1."""
+    from vg3s.report.stats import seeds_needed
+
+    assert seeds_needed(effect, 1.0, 1.0) == n
+    assert seeds_needed(-effect * 2, math.sqrt(2.0) * 2, 0.0) == n  # sign-free; sd pooled as sqrt((a^2+b^2)/2)
+    assert seeds_needed(0.0, 1.0, 1.0) is None and seeds_needed(0.01, 1.0, 1.0, limit=50) is None
+    assert seeds_needed(0.3, 0.0, 0.0) == 2

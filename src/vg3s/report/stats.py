@@ -7,6 +7,11 @@ degrees of freedom ``df = se^4 / ((s_a^2 / n_a)^2 / (n_a - 1) + (s_b^2 / n_b)^2 
 ``d +- t_{0.975, df} * se`` and the two-sided p-value of ``scipy.stats.ttest_ind(a, b, equal_var=False)``. A row
 with fewer than two values has no spread: no standard deviation, no interval and no test (a difference of
 means only).
+
+:func:`seeds_needed` answers the question an unresolved difference leaves: how many seeds per row would resolve
+a difference of the observed size at the observed spread, with the usual 80 % power (two-sided t-test at ALPHA,
+equal n per row, the pooled standard deviation ``sqrt((s_a^2 + s_b^2) / 2)``, the power from the noncentral t
+distribution ``scipy.stats.nct``).
 """
 
 from __future__ import annotations
@@ -14,10 +19,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["Summary", "Comparison", "summarize", "compare", "ALPHA"]
+__all__ = ["Summary", "Comparison", "summarize", "compare", "seeds_needed", "ALPHA", "POWER"]
 
 #: significance level: a difference with p < ALPHA is "resolved"; intervals are (1 - ALPHA) = 95 %
 ALPHA = 0.05
+#: the power :func:`seeds_needed` asks for
+POWER = 0.8
 
 
 @dataclass(frozen=True)
@@ -83,3 +90,24 @@ def compare(values: list[float], reference: list[float]) -> Comparison | None:
     half = float(stats.t.ppf(1 - ALPHA / 2, df)) * se
     test = stats.ttest_ind(values, reference, equal_var=False)
     return Comparison(diff, diff - half, diff + half, df, float(test.statistic), float(test.pvalue))
+
+
+def seeds_needed(diff: float, std_a: float, std_b: float, power: float = POWER, limit: int = 1000) -> int | None:
+    """Seeds per row (n >= 2) at which a two-sided t-test at ALPHA has ``power`` against a true difference
+    ``diff`` with the pooled standard deviation of ``std_a`` and ``std_b``; ``None`` beyond ``limit`` (or for no
+    difference). With no spread at all any n >= 2 resolves a non-zero difference."""
+    from scipy import stats
+
+    sd = math.sqrt((std_a**2 + std_b**2) / 2)
+    if diff == 0.0:
+        return None
+    if sd == 0.0:
+        return 2
+    effect = abs(diff) / sd
+    for n in range(2, limit + 1):
+        df = 2 * n - 2
+        crit = float(stats.t.ppf(1 - ALPHA / 2, df))
+        nc = effect * math.sqrt(n / 2)
+        if float(stats.nct.sf(crit, df, nc) + stats.nct.cdf(-crit, df, nc)) >= power:
+            return n
+    return None

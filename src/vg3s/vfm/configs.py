@@ -9,10 +9,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-_DEMO: dict[str, dict[str, Any]] = {"demo": {"variant": "tiny"}}
-# VGGT (the demo's default VFM), DVGT, DINOv2 and DINOv3: the N = 12 `deep` variants with their shipped weights
-# (3D-supervised, over frames, self-supervised), so that HGFA's K = 4 groups fuse 3 layers each (at N = 4 GATF has
-# nothing to fuse); the VGGT demo training step is within 15 % of the `tiny` one (docs/pretraining.md)
+# Every family (VGGT, the demo's default, DGGT, DVGT, DINOv2, DINOv3): the N = 12 `deep` variants with their
+# shipped weights (3D-supervised, over frames, self-supervised), so that HGFA's K = 4 groups fuse 3 layers each
+# (at N = 4 GATF has nothing to fuse); the VGGT demo training step is within 15 % of the `tiny` one
+# (docs/pretraining.md)
 _DEMO_DEEP_PRETRAINED: dict[str, dict[str, Any]] = {"demo": {"variant": "deep", "weights": "demo"}}
 
 
@@ -64,7 +64,7 @@ class DGGTConfig(VFMConfigBase):
 
     _target_: str = "vg3s.vfm.dggt.build_dggt"
     variant: str = "dggt"
-    presets: ClassVar[dict[str, dict[str, Any]]] = _DEMO
+    presets: ClassVar[dict[str, dict[str, Any]]] = _DEMO_DEEP_PRETRAINED
 
 
 @dataclass
