@@ -184,7 +184,7 @@ def test_a_training_step_reads_nothing_back_between_checked_steps(tiny_cfg, monk
         monkeypatch.setattr(torch.Tensor, name, counted(getattr(torch.Tensor, name)))
     trainer.state.step = 1  # kernels.check_finite_every=2: step 1 is not checked
     row = trainer.train_step(batch)
-    host = {("vg3s/ops/dropout.py", "_dropout_op"), ("vg3s/occupancy/loss.py", "check_labels")}
+    host = {("vg3s/ops/dropout.py", "_cpp_forward"), ("vg3s/occupancy/loss.py", "check_labels")}
     assert set(reads) == host
     reads.clear()
     trainer.state.step = 2

@@ -8,7 +8,8 @@ so a shared cache never serves a foreign build; it is compiled to a private temp
 concurrent builders never see half a file.
 
 The ops (:mod:`vg3s.ops.splat`, :mod:`~vg3s.ops.deform`, :mod:`~vg3s.ops.spconv`, :mod:`~vg3s.ops.fps`,
-:mod:`~vg3s.ops.dropout`) call these entry points from their CPU custom-op implementations;
+:mod:`~vg3s.ops.dropout`) declare their entry points (:class:`vg3s.ops.abi.CFunction`, the C parameter list
+as the source writes it) and call them by parameter name through :func:`vg3s.ops.abi.call`;
 :mod:`vg3s.ops.dispatch` asks :func:`load_library` whether the C++ path is there and otherwise takes the
 pure-PyTorch path (one warning per process).
 """
@@ -26,15 +27,12 @@ import threading
 import warnings
 from pathlib import Path
 
-import torch
-from torch import Tensor
+from . import OP_MODULES
 
-from vg3s.interfaces import ContractError
-
-__all__ = ["load_library", "available", "library_error", "require", "dtype_suffix", "pointers", "KernelState"]
+__all__ = ["load_library", "available", "library_error", "KernelState", "entry_point"]
 
 _CSRC = Path(__file__).with_name("csrc")
-_SOURCES = tuple(_CSRC / f"{name}_cpu.cpp" for name in ("splat", "deform", "spconv", "fps", "dropout"))
+_SOURCES = tuple(_CSRC / f"{name}_cpu.cpp" for name in OP_MODULES)
 _HEADERS = (_CSRC / "threads.h", _CSRC / "simd.h")
 
 
@@ -46,6 +44,8 @@ class KernelState:
         self.tried = False
         self.lib: ctypes.CDLL | None = None
         self.error = ""
+        #: entry points whose argument types are set (:func:`vg3s.ops.abi.call` binds each on first use)
+        self.bound: dict[str, ctypes._CFuncPtr] = {}
 
 
 _STATE = KernelState()
@@ -105,35 +105,13 @@ def _build() -> Path:
     return target
 
 
-def _declare(lib: ctypes.CDLL) -> None:
-    """Argument types of every exported function (ctypes would otherwise pass 64-bit ints as C ints)."""
-    ptr, i64, i32, f64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int, ctypes.c_double
-    splat_head = [i64, i32, i32, i32, i32, ctypes.POINTER(f64), f64]
-    deform_head = [i64, i32, i32, i32, i64, i64]
-    for suffix in ("f32", "f64"):
-        getattr(lib, f"vg3s_splat_forward_{suffix}").argtypes = splat_head + [ptr] * 7 + [i32]
-        getattr(lib, f"vg3s_splat_backward_{suffix}").argtypes = splat_head + [ptr] * 11 + [i32]
-        getattr(lib, f"vg3s_deform_forward_{suffix}").argtypes = deform_head + [ptr] * 7 + [i32]
-        getattr(lib, f"vg3s_deform_backward_{suffix}").argtypes = deform_head + [ptr] * 10 + [i32]
-        getattr(lib, f"vg3s_spconv_apply_{suffix}").argtypes = [i64, i32, i32, i32] + [ptr] * 6 + [i32]
-        getattr(lib, f"vg3s_spconv_weight_grad_{suffix}").argtypes = [i32, i32, i32] + [ptr] * 6 + [i32]
-        getattr(lib, f"vg3s_spconv_pack_{suffix}").argtypes = [i32, i32, i32, i32, ptr, ptr]
-    for suffix in ("f32", "f64", "bf16"):
-        getattr(lib, f"vg3s_dropout_{suffix}").argtypes = [ptr, ptr, i64, ctypes.c_uint64, ctypes.c_uint32, f64, i32]
-    lib.vg3s_fps.argtypes = [i64, i64, i64, ptr, ptr, ptr, i32]
-    lib.vg3s_splat_state_numel.argtypes = [i32, i32, i32, i32]
-    lib.vg3s_splat_state_numel.restype = i64
-
-
 def load_library() -> ctypes.CDLL | None:
     """The compiled library, or ``None`` (with one ``RuntimeWarning`` per process) when it cannot be built."""
     with _STATE.lock:
         if not _STATE.tried:
             _STATE.tried = True
             try:
-                lib = ctypes.CDLL(str(_build()))
-                _declare(lib)
-                _STATE.lib = lib
+                _STATE.lib = ctypes.CDLL(str(_build()))
             except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
                 _STATE.error = str(exc)
                 warnings.warn(f"vg3s: the compiled CPU kernels are unavailable ({exc}); splatting, deformable "
@@ -156,20 +134,15 @@ def library_error() -> str:
     return _STATE.error
 
 
-def require(who: str, dtype: torch.dtype, **tensors: Tensor) -> None:
-    """Raise a :class:`~vg3s.interfaces.ContractError` unless every tensor is a CPU tensor of ``dtype``: the
-    kernels read raw pointers, so a wrong dtype or device would be read as garbage."""
-    for name, t in tensors.items():
-        if t.device.type != "cpu" or t.dtype != dtype:
-            raise ContractError(f"{who}: {name} must be a {str(dtype).removeprefix('torch.')} CPU tensor, got "
-                                f"{str(t.dtype).removeprefix('torch.')} on {t.device}")
-
-
-def dtype_suffix(t: Tensor) -> str:
-    """The entry-point suffix (``"f32"`` / ``"f64"``) of a float32 / float64 tensor."""
-    return "f64" if t.dtype == torch.float64 else "f32"
-
-
-def pointers(tensors: list[Tensor]) -> ctypes.Array:
-    """A C array of the tensors' data pointers (the kernels' ``const T* const*`` arguments)."""
-    return (ctypes.c_void_p * len(tensors))(*[t.data_ptr() for t in tensors])
+def entry_point(symbol: str, argtypes: list, restype: type | None) -> ctypes._CFuncPtr:
+    """The library's function ``symbol`` with its argument and result types set (ctypes would otherwise pass
+    64-bit ints as C ints); set once per loaded library. The library must be there (:func:`available`)."""
+    fn = _STATE.bound.get(symbol)
+    if fn is None:
+        lib = load_library()
+        if lib is None:
+            raise RuntimeError(f"{symbol}: the C++ CPU kernels could not be built ({library_error()})")
+        fn = getattr(lib, symbol)
+        fn.argtypes, fn.restype = argtypes, restype
+        _STATE.bound[symbol] = fn
+    return fn

@@ -19,16 +19,19 @@ masked), then a weighted ``index_add_``. It needs no host synchronisation.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from . import cpu
-from .dispatch import resolve, triton_module
+from .abi import FLOATS, CFunction, call
+from .decl import Kernel, OpDecl, launcher, register
+from .dispatch import resolve
 
-__all__ = ["SamplingLevels", "deformable_sample", "CPP_DTYPES", "TRITON_DTYPES", "CPP_MAX_GROUPS"]
+__all__ = ["SamplingLevels", "deformable_sample", "OP", "CPP_DTYPES", "TRITON_DTYPES", "CPP_MAX_GROUPS"]
 
-CPP_DTYPES = (torch.float32, torch.float64)
+CPP_DTYPES = FLOATS
 TRITON_DTYPES = (torch.float32,)
 #: attention groups the C++ kernel takes (its per-tap scratch size)
 CPP_MAX_GROUPS = 64
@@ -78,71 +81,42 @@ def _maps(levels: list[Tensor], dtype: torch.dtype, layout: str) -> list[Tensor]
     return _convert(levels, dtype, layout)
 
 
-@torch.library.custom_op("vg3s::deform_sample", mutates_args=(), device_types="cpu")
-def _sample_op(img: Tensor, gid: Tensor, rows: int, uv: Tensor, weights: Tensor, maps: list[Tensor],
-               impl: str) -> Tensor:
-    """``img / gid [n]`` int64, ``uv [n, 2]``, ``weights [n, L, G]``, ``L`` channels-last maps
-    ``[B * S, h, w, D]`` of one float dtype -> ``[rows, D]``. CPU: the C++ kernel (``impl="triton"``: Triton
-    under the interpreter, for tests)."""
-    if impl == "triton":
-        return triton_module("deform").forward(img, gid, rows, uv, weights, maps)
-    cpu.require("deformable sampling", uv.dtype, uv=uv, weights=weights,
-                **{f"maps[{i}]": m for i, m in enumerate(maps)})
-    cpu.require("deformable sampling", torch.int64, img=img, gid=gid)
+_HEAD = "int64_t n, int L, int G, int D, int64_t rows, int64_t images, const int64_t* hw, const T* const* maps, "
+_C_FORWARD = CFunction("vg3s_deform_forward", _HEAD + "const int64_t* img, const int64_t* gid, const T* uv, "
+                       "const T* w, T* out, int nthreads", FLOATS)
+_C_BACKWARD = CFunction("vg3s_deform_backward", _HEAD + "const int64_t* img, const int64_t* gid, const T* uv, "
+                        "const T* w, const T* grad_out, T* const* g_maps, T* g_uv, T* g_w, int nthreads", FLOATS)
+
+
+def _cpp_call(fn: CFunction, who: str, img: Tensor, gid: Tensor, rows: int, uv: Tensor, weights: Tensor,
+              maps: list[Tensor], **tensors: Any) -> None:
     n, num_levels, g = weights.shape
-    out = uv.new_empty(rows, maps[0].shape[-1])
-    hw = torch.tensor([m.shape[1:3] for m in maps], dtype=torch.int64)
-    args = [t.contiguous() for t in (img, gid, uv, weights)]
     maps = [m.contiguous() for m in maps]
-    getattr(cpu.load_library(), f"vg3s_deform_forward_{cpu.dtype_suffix(uv)}")(
-        n, num_levels, g, out.shape[1], rows, maps[0].shape[0], hw.data_ptr(), cpu.pointers(maps),
-        *[t.data_ptr() for t in args], out.data_ptr(), torch.get_num_threads())
+    call(fn, who, uv.dtype, n=n, L=num_levels, G=g, D=maps[0].shape[-1], rows=rows, images=maps[0].shape[0],
+         hw=torch.tensor([m.shape[1:3] for m in maps], dtype=torch.int64), maps=maps, img=img.contiguous(),
+         gid=gid.contiguous(), uv=uv.contiguous(), w=weights.contiguous(), **tensors)
+
+
+def _cpp_forward(img: Tensor, gid: Tensor, rows: int, uv: Tensor, weights: Tensor, maps: list[Tensor]) -> Tensor:
+    out = uv.new_empty(rows, maps[0].shape[-1])
+    _cpp_call(_C_FORWARD, "deformable sampling", img, gid, rows, uv, weights, maps, out=out)
     return out
 
 
-@_sample_op.register_kernel("cuda")
-def _sample_cuda(img: Tensor, gid: Tensor, rows: int, uv: Tensor, weights: Tensor, maps: list[Tensor],
-                 impl: str) -> Tensor:
-    return triton_module("deform").forward(img, gid, rows, uv, weights, maps)
+def _cpp_backward(img: Tensor, gid: Tensor, uv: Tensor, weights: Tensor, maps: list[Tensor],
+                  grad_out: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    g_flat = maps[0].new_zeros(sum(m.numel() for m in maps))
+    g_uv, g_w = uv.new_empty(uv.shape), weights.new_empty(weights.shape)
+    _cpp_call(_C_BACKWARD, "deformable sampling backward", img, gid, grad_out.shape[0], uv, weights, maps,
+              grad_out=grad_out.to(uv.dtype).contiguous(), g_maps=_split(g_flat, maps), g_uv=g_uv, g_w=g_w)
+    return g_uv, g_w, g_flat
 
 
-@_sample_op.register_fake
 def _sample_fake(img: Tensor, gid: Tensor, rows: int, uv: Tensor, weights: Tensor, maps: list[Tensor],
                  impl: str) -> Tensor:
     return uv.new_empty(rows, maps[0].shape[-1])
 
 
-@torch.library.custom_op("vg3s::deform_sample_backward", mutates_args=(), device_types="cpu")
-def _sample_backward_op(img: Tensor, gid: Tensor, uv: Tensor, weights: Tensor, maps: list[Tensor], grad_out: Tensor,
-                        impl: str) -> tuple[Tensor, Tensor, Tensor]:
-    """Gradients of :func:`_sample_op`: ``(g_uv [n, 2], g_weights [n, L, G], g_flat)``; ``g_flat`` holds the
-    map gradients one after the other (custom-op outputs may not alias each other, so they are one tensor)."""
-    if impl == "triton":
-        return triton_module("deform").backward_flat(img, gid, uv, weights, maps, grad_out)
-    cpu.require("deformable sampling backward", uv.dtype, uv=uv, weights=weights,
-                **{f"maps[{i}]": m for i, m in enumerate(maps)})
-    cpu.require("deformable sampling backward", torch.int64, img=img, gid=gid)
-    n, num_levels, g = weights.shape
-    maps = [m.contiguous() for m in maps]
-    g_flat = maps[0].new_zeros(sum(m.numel() for m in maps))
-    g_maps = _split(g_flat, maps)
-    g_uv, g_w = uv.new_empty(uv.shape), weights.new_empty(weights.shape)
-    hw = torch.tensor([m.shape[1:3] for m in maps], dtype=torch.int64)
-    args = [t.contiguous() for t in (img, gid, uv, weights, grad_out.to(uv.dtype))]  # held: the kernel reads them
-    getattr(cpu.load_library(), f"vg3s_deform_backward_{cpu.dtype_suffix(uv)}")(
-        n, num_levels, g, maps[0].shape[-1], grad_out.shape[0], maps[0].shape[0], hw.data_ptr(), cpu.pointers(maps),
-        *[t.data_ptr() for t in args], cpu.pointers(g_maps), g_uv.data_ptr(), g_w.data_ptr(),
-        torch.get_num_threads())
-    return g_uv, g_w, g_flat
-
-
-@_sample_backward_op.register_kernel("cuda")
-def _sample_backward_cuda(img: Tensor, gid: Tensor, uv: Tensor, weights: Tensor, maps: list[Tensor],
-                          grad_out: Tensor, impl: str) -> tuple[Tensor, Tensor, Tensor]:
-    return triton_module("deform").backward_flat(img, gid, uv, weights, maps, grad_out)
-
-
-@_sample_backward_op.register_fake
 def _sample_backward_fake(img: Tensor, gid: Tensor, uv: Tensor, weights: Tensor, maps: list[Tensor],
                           grad_out: Tensor, impl: str) -> tuple[Tensor, Tensor, Tensor]:
     return uv.new_empty(uv.shape), weights.new_empty(weights.shape), maps[0].new_empty(sum(m.numel() for m in maps))
@@ -164,7 +138,40 @@ def _sample_backward(ctx, grad: Tensor):
     return None, None, None, g_uv, g_w, _split(g_flat, maps), None
 
 
-_sample_op.register_autograd(_sample_backward, setup_context=_sample_setup)
+#: forward: ``img / gid [n]`` int64, ``uv [n, 2]``, ``weights [n, L, G]``, ``L`` channels-last maps
+#: ``[B * S, h, w, D]`` of one float dtype -> ``[rows, D]``; backward: ``(g_uv [n, 2], g_weights [n, L, G],
+#: g_flat)``, ``g_flat`` the map gradients one after the other (custom-op outputs may not alias each other)
+_FORWARD = Kernel("deform_sample", "(Tensor img, Tensor gid, int rows, Tensor uv, Tensor weights, Tensor[] maps, "
+                  "str impl) -> Tensor", _cpp_forward, launcher("deform", "forward"), _sample_fake, _sample_setup,
+                  _sample_backward)
+_BACKWARD = Kernel("deform_sample_backward", "(Tensor img, Tensor gid, Tensor uv, Tensor weights, Tensor[] maps, "
+                   "Tensor grad_out, str impl) -> (Tensor, Tensor, Tensor)", _cpp_backward,
+                   launcher("deform", "backward_flat"), _sample_backward_fake)
+
+
+def _reference(levels: list[Tensor], img: Tensor, gid: Tensor, rows: int, uv: Tensor, weights: Tensor) -> Tensor:
+    """The PyTorch path of :func:`deformable_sample` (any device and float dtype; ``n > 0`` pairs)."""
+    n, _, g = weights.shape
+    d = levels[0].shape[2]
+    images = levels[0].shape[0] * levels[0].shape[1]
+    u = 2 * uv[:, 0] - 1
+    total = 0
+    for lvl, stacked in enumerate(_maps(levels, uv.dtype, "stacked")):  # [1, D, B * S * (h + 1), w]
+        h = stacked.shape[2] // images - 1
+        # row (h + 1) * img + v h - 0.5 of the stacked map, in grid_sample's [-1, 1] convention
+        v = 2 * ((h + 1) * img.to(uv.dtype) + h * uv[:, 1]) / stacked.shape[2] - 1
+        grid = torch.stack([u, v], dim=-1).view(1, n, 1, 2)
+        sampled = F.grid_sample(stacked, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        # a tap more than a pixel above / below its image would read the neighbouring image: it reads 0 instead
+        y = h * uv[:, 1] - 0.5
+        w = weights[:, lvl] * ((y >= -1) & (y < h)).to(weights.dtype)[:, None]
+        total = total + (sampled[0, :, :, 0].t().reshape(n, g, d // g) * w[..., None]).reshape(n, d)
+    return uv.new_zeros(rows, d).index_add_(0, gid, total)
+
+
+OP = OpDecl("deform", "deformable sampling", _reference, CPP_DTYPES, TRITON_DTYPES, (_C_FORWARD, _C_BACKWARD),
+            (_FORWARD, _BACKWARD))
+_sample_op, _sample_backward_op = register(OP)
 
 
 def deformable_sample(levels: list[Tensor], img: Tensor, gid: Tensor, rows: int, uv: Tensor,
@@ -183,21 +190,8 @@ def deformable_sample(levels: list[Tensor], img: Tensor, gid: Tensor, rows: int,
     if n == 0:
         return uv.new_zeros(rows, d)
     limit = f"the C++ kernel takes at most {CPP_MAX_GROUPS} attention groups, got {g}" if g > CPP_MAX_GROUPS else ""
-    impl = resolve("deformable sampling", uv.device, uv.dtype, CPP_DTYPES, TRITON_DTYPES, cpp_limit=limit)
-    if impl != "torch":
-        maps = _maps(levels, uv.dtype, "channels_last")  # float32 even under autocast
-        return _sample_op(img, gid, rows, uv.contiguous(), weights.to(uv.dtype).contiguous(), maps, impl)
-    images = levels[0].shape[0] * levels[0].shape[1]
-    u = 2 * uv[:, 0] - 1
-    total = 0
-    for lvl, stacked in enumerate(_maps(levels, uv.dtype, "stacked")):  # [1, D, B * S * (h + 1), w]
-        h = stacked.shape[2] // images - 1
-        # row (h + 1) * img + v h - 0.5 of the stacked map, in grid_sample's [-1, 1] convention
-        v = 2 * ((h + 1) * img.to(uv.dtype) + h * uv[:, 1]) / stacked.shape[2] - 1
-        grid = torch.stack([u, v], dim=-1).view(1, n, 1, 2)
-        sampled = F.grid_sample(stacked, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        # a tap more than a pixel above / below its image would read the neighbouring image: it reads 0 instead
-        y = h * uv[:, 1] - 0.5
-        w = weights[:, lvl] * ((y >= -1) & (y < h)).to(weights.dtype)[:, None]
-        total = total + (sampled[0, :, :, 0].t().reshape(n, g, d // g) * w[..., None]).reshape(n, d)
-    return uv.new_zeros(rows, d).index_add_(0, gid, total)
+    impl = resolve(OP.title, uv.device, uv.dtype, OP.cpp_dtypes, OP.triton_dtypes, cpp_limit=limit)
+    if impl == "torch":
+        return OP.reference(levels, img, gid, rows, uv, weights)
+    maps = _maps(levels, uv.dtype, "channels_last")  # float32 even under autocast
+    return _sample_op(img, gid, rows, uv.contiguous(), weights.to(uv.dtype).contiguous(), maps, impl)

@@ -23,18 +23,16 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vg3s.interfaces import ContractError
-
-from . import cpu
+from .abi import CFunction, call
+from .decl import Kernel, OpDecl, register
 from .dispatch import resolve, triton_module
 
-__all__ = ["Dropout", "dropout", "threshold", "CPP_DTYPES", "TRITON_DTYPES"]
+__all__ = ["Dropout", "dropout", "OP", "threshold", "CPP_DTYPES", "TRITON_DTYPES"]
 
 #: dtypes of the C++ kernel (bfloat16 computed in float32, rounded once)
 CPP_DTYPES = (torch.float32, torch.float64, torch.bfloat16)
 #: dtypes of the Triton kernel (bfloat16 / float16 computed in float32)
 TRITON_DTYPES = (torch.float32, torch.float64, torch.bfloat16, torch.float16)
-_SUFFIX = {torch.float32: "f32", torch.float64: "f64", torch.bfloat16: "bf16"}
 
 
 def threshold(p: float) -> int:
@@ -42,35 +40,27 @@ def threshold(p: float) -> int:
     return min(round(p * 2**32), 2**32 - 1)
 
 
+_C_DROPOUT = CFunction("vg3s_dropout", "const T* x, T* y, int64_t n, uint64_t seed, uint32_t threshold, double scale, "
+                       "int nthreads", CPP_DTYPES)
+
+
 def _cpp(x: Tensor, p: float, seed: int) -> Tensor:
     """``x * mask(seed) / (1 - p)`` for any shape (one flat pass over a contiguous copy; contiguous result)."""
-    if x.dtype not in _SUFFIX or x.device.type != "cpu":
-        raise ContractError(f"dropout: the C++ kernel takes float32 / float64 / bfloat16 CPU tensors, got {x.dtype} "
-                            f"on {x.device}")
     x = x.contiguous()
     out = torch.empty_like(x)
-    getattr(cpu.load_library(), f"vg3s_dropout_{_SUFFIX[x.dtype]}")(
-        x.data_ptr(), out.data_ptr(), x.numel(), seed, threshold(p), 1.0 / (1.0 - p), torch.get_num_threads())
+    call(_C_DROPOUT, "dropout", x.dtype, x=x, y=out, n=x.numel(), seed=seed, threshold=threshold(p),
+         scale=1.0 / (1.0 - p))
     return out
 
 
-@torch.library.custom_op("vg3s::dropout", mutates_args=(), device_types="cpu")
-def _dropout_op(x: Tensor, p: float, seed: Tensor, impl: str) -> Tensor:
-    """``x [...]`` -> ``x * mask(seed) / (1 - p)`` (contiguous); ``seed`` a CPU int64 scalar tensor, ``p < 1``.
-
-    CPU: the C++ kernel (``impl="triton"``: the Triton kernel, under the interpreter, for tests).
-    """
-    if impl == "triton":
-        return triton_module("dropout").forward(x, p, int(seed))
+def _cpp_forward(x: Tensor, p: float, seed: Tensor) -> Tensor:
     return _cpp(x, p, int(seed))
 
 
-@_dropout_op.register_kernel("cuda")
-def _dropout_cuda(x: Tensor, p: float, seed: Tensor, impl: str) -> Tensor:
+def _triton_forward(x: Tensor, p: float, seed: Tensor) -> Tensor:
     return triton_module("dropout").forward(x, p, int(seed))  # the seed lives on the CPU: no synchronisation
 
 
-@_dropout_op.register_fake
 def _dropout_fake(x: Tensor, p: float, seed: Tensor, impl: str) -> Tensor:
     return x.new_empty(x.shape)
 
@@ -85,7 +75,18 @@ def _dropout_backward(ctx, grad: Tensor):
     return _dropout_op(grad, ctx.p, seed, ctx.impl), None, None, None  # the forward's mask and scale
 
 
-_dropout_op.register_autograd(_dropout_backward, setup_context=_dropout_setup)
+#: ``x [...]`` -> ``x * mask(seed) / (1 - p)`` (contiguous); ``seed`` a CPU int64 scalar tensor, ``p < 1``; its
+#: backward is itself (the same seed)
+_KERNEL = Kernel("dropout", "(Tensor x, float p, Tensor seed, str impl) -> Tensor", _cpp_forward, _triton_forward,
+                 _dropout_fake, _dropout_setup, _dropout_backward)
+
+
+def _reference(x: Tensor, p: float) -> Tensor:
+    return F.dropout(x, p, training=True)
+
+
+OP = OpDecl("dropout", "dropout", _reference, CPP_DTYPES, TRITON_DTYPES, (_C_DROPOUT,), (_KERNEL,))
+(_dropout_op,) = register(OP)
 
 
 def dropout(x: Tensor, p: float, training: bool = True) -> Tensor:
@@ -94,9 +95,9 @@ def dropout(x: Tensor, p: float, training: bool = True) -> Tensor:
         raise ValueError(f"dropout probability must be in [0, 1], got {p!r}")
     if not training or p == 0.0:
         return x
-    impl = resolve("dropout", x.device, x.dtype, CPP_DTYPES, TRITON_DTYPES)
+    impl = resolve(OP.title, x.device, x.dtype, OP.cpp_dtypes, OP.triton_dtypes)
     if impl == "torch" or p == 1.0:
-        return F.dropout(x, p, training=True)
+        return OP.reference(x, p)
     seed = torch.randint(0, 2**63 - 1, (), dtype=torch.int64)  # the default CPU generator's stream
     return _dropout_op(x, p, seed, impl)
 

@@ -18,39 +18,35 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from . import checks, cpu
-from .dispatch import resolve, triton_module
+from . import checks
+from .abi import CFunction, call
+from .decl import Kernel, OpDecl, launcher, register
+from .dispatch import resolve
 
-__all__ = ["farthest_point_sampling"]
+__all__ = ["farthest_point_sampling", "OP"]
 
 _DTYPES = (torch.float32,)
 
 
-@torch.library.custom_op("vg3s::fps", mutates_args=(), device_types="cpu")
-def _fps_op(points: Tensor, counts: Tensor, k: int, impl: str) -> Tensor:
-    """``points [B, N, 3]`` float32, ``counts [B]`` int64 in ``[1, N]`` -> picks ``[B, k]`` int64.
+_C_FPS = CFunction("vg3s_fps", "int64_t B, int64_t N, int64_t k, const float* points, const int64_t* counts, "
+                   "int64_t* out, int nthreads")
 
-    CPU: the C++ kernel (``impl="triton"``: the Triton kernel, under the interpreter, for tests).
-    """
-    if impl == "triton":
-        return triton_module("fps").forward(points, counts, k)
-    cpu.require("farthest_point_sampling", torch.float32, points=points)
-    cpu.require("farthest_point_sampling", torch.int64, counts=counts)
+
+def _cpp(points: Tensor, counts: Tensor, k: int) -> Tensor:
     b, n, _ = points.shape
-    pts, cnt = points.contiguous(), counts.contiguous()
     idx = torch.empty(b, k, dtype=torch.int64)
-    cpu.load_library().vg3s_fps(b, n, k, pts.data_ptr(), cnt.data_ptr(), idx.data_ptr(), torch.get_num_threads())
+    call(_C_FPS, "farthest_point_sampling", B=b, N=n, k=k, points=points.contiguous(), counts=counts.contiguous(),
+         out=idx)
     return idx
 
 
-@_fps_op.register_kernel("cuda")
-def _fps_cuda(points: Tensor, counts: Tensor, k: int, impl: str) -> Tensor:
-    return triton_module("fps").forward(points, counts, k)
-
-
-@_fps_op.register_fake
 def _fps_fake(points: Tensor, counts: Tensor, k: int, impl: str) -> Tensor:
     return points.new_empty((points.shape[0], k), dtype=torch.int64)
+
+
+#: ``points [B, N, 3]`` float32, ``counts [B]`` int64 in ``[1, N]`` -> picks ``[B, k]`` int64 (no gradient)
+_KERNEL = Kernel("fps", "(Tensor points, Tensor counts, int k, str impl) -> Tensor", _cpp, launcher("fps", "forward"),
+                 _fps_fake)
 
 
 def farthest_point_sampling(points: Tensor, counts: Tensor, k: int) -> Tensor:
@@ -71,10 +67,10 @@ def farthest_point_sampling(points: Tensor, counts: Tensor, k: int) -> Tensor:
         return torch.zeros(b, 0, dtype=torch.int64, device=points.device)
     pts = points.detach().float()
     cnt = counts.to(device=points.device, dtype=torch.int64).clamp(1, n)
-    impl = resolve("farthest_point_sampling", points.device, pts.dtype, _DTYPES, _DTYPES)
+    impl = resolve(OP.title, points.device, pts.dtype, OP.cpp_dtypes, OP.triton_dtypes)
     if impl != "torch":
         return _fps_op(pts, cnt, k, impl)
-    return _reference(pts, cnt, k)
+    return OP.reference(pts, cnt, k)
 
 
 def _reference(points: Tensor, counts: Tensor, k: int) -> Tensor:
@@ -96,3 +92,7 @@ def _reference(points: Tensor, counts: Tensor, k: int) -> Tensor:
         last = dist.argmax(1, keepdim=True)
         idx[:, i] = last[:, 0]
     return idx
+
+
+OP = OpDecl("fps", "farthest_point_sampling", _reference, _DTYPES, _DTYPES, (_C_FPS,), (_KERNEL,))
+(_fps_op,) = register(OP)

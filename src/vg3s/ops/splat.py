@@ -18,20 +18,20 @@ from a per-voxel state), so memory is ``O(voxels + Gaussians)``. Dispatch (:mod:
 
 from __future__ import annotations
 
-import ctypes
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-from . import cpu
-from .dispatch import resolve, triton_module
+from .abi import FLOATS, CFunction, call
+from .decl import Kernel, OpDecl, launcher, register
+from .dispatch import resolve
 
-__all__ = ["splat", "PROB_EPS", "CPP_DTYPES", "TRITON_DTYPES"]
+__all__ = ["splat", "OP", "PROB_EPS", "CPP_DTYPES", "TRITON_DTYPES"]
 
-CPP_DTYPES = (torch.float32, torch.float64)
+CPP_DTYPES = FLOATS
 TRITON_DTYPES = (torch.float32,)
 #: below this total probability a voxel gets uniform semantics (reference ``prob_sum > 1e-9``)
 PROB_EPS = 1e-9
@@ -55,74 +55,52 @@ def _state_shape(impl: str, n_ch: int, shape: list[int]) -> tuple[int, ...]:
     return (x * y * z, n_ch + 2)
 
 
-# --------------------------------------------------------------------------- custom ops (native kernels)
-def _cpp_call(name: str, means: Tensor, sem: Tensor, shape: list[int], lower: list[float], voxel_size: float,
-              tensors: list[Tensor]) -> None:
+# --------------------------------------------------------------------------- C++ kernel
+_HEAD = "int64_t J, int C, int X, int Y, int Z, const double* lower, double voxel, "
+_C_FORWARD = CFunction("vg3s_splat_forward", _HEAD + "const T* means, const T* cinv, const T* w, const T* sem, "
+                       "const int32_t* bounds, T* out, T* state, int nthreads", FLOATS)
+_C_BACKWARD = CFunction("vg3s_splat_backward", _HEAD + "const T* means, const T* cinv, const T* w, const T* sem, "
+                        "const int32_t* bounds, const T* state, const T* grad_out, T* g_means, T* g_cinv, T* g_w, "
+                        "T* g_sem, int nthreads", FLOATS)
+#: the C++ kernel's own count of its state's elements (``_state_shape`` must agree; tests/ops/test_splat.py)
+C_STATE_NUMEL = CFunction("vg3s_splat_state_numel", "int C, int X, int Y, int Z", restype="int64_t")
+
+
+def _cpp_call(fn: CFunction, who: str, means: Tensor, cinv: Tensor, weight: Tensor, sem: Tensor, bounds: Tensor,
+              shape: list[int], lower: list[float], voxel_size: float, **tensors: Tensor) -> None:
     x, y, z = shape
-    fn = getattr(cpu.load_library(), f"vg3s_splat_{name}_{cpu.dtype_suffix(means)}")
-    fn(means.shape[0], sem.shape[1], x, y, z, (ctypes.c_double * 3)(*lower), float(voxel_size),
-       *[t.data_ptr() for t in tensors], torch.get_num_threads())
+    call(fn, who, means.dtype, J=means.shape[0], C=sem.shape[1], X=x, Y=y, Z=z, lower=lower, voxel=float(voxel_size),
+         means=means.contiguous(), cinv=cinv.contiguous(), w=weight.contiguous(), sem=sem.contiguous(),
+         bounds=bounds.contiguous(), **tensors)
 
 
-@torch.library.custom_op("vg3s::splat_forward", mutates_args=(), device_types="cpu")
-def _forward_op(means: Tensor, cinv: Tensor, weight: Tensor, sem: Tensor, bounds: Tensor, shape: list[int],
-                lower: list[float], voxel_size: float, impl: str) -> tuple[Tensor, Tensor]:
-    """``means [J, 3]``, ``cinv [J, 6]``, ``weight [J]``, ``sem [J, C]`` (one float dtype), ``bounds [J, 6]``
-    int32 -> ``(out [X, Y, Z, C + 1], state)``. CPU: the C++ kernel (``impl="triton"``: Triton under the
-    interpreter, for tests)."""
-    if impl == "triton":
-        return triton_module("splat").forward(means, cinv, weight, sem, bounds, shape, lower, voxel_size)
-    cpu.require("splat", means.dtype, means=means, cinv=cinv, weight=weight, sem=sem)
-    cpu.require("splat", torch.int32, bounds=bounds)
-    args = [t.contiguous() for t in (means, cinv, weight, sem, bounds)]
+def _cpp_forward(means: Tensor, cinv: Tensor, weight: Tensor, sem: Tensor, bounds: Tensor, shape: list[int],
+                 lower: list[float], voxel_size: float) -> tuple[Tensor, Tensor]:
     out = means.new_empty(*shape, sem.shape[1] + 1)
-    state = means.new_empty(_state_shape(impl, sem.shape[1], shape))
-    _cpp_call("forward", means, sem, shape, lower, voxel_size, [*args, out, state])
+    state = means.new_empty(_state_shape("cpp", sem.shape[1], shape))
+    _cpp_call(_C_FORWARD, "splat", means, cinv, weight, sem, bounds, shape, lower, voxel_size, out=out, state=state)
     return out, state
 
 
-@_forward_op.register_kernel("cuda")
-def _forward_cuda(means: Tensor, cinv: Tensor, weight: Tensor, sem: Tensor, bounds: Tensor, shape: list[int],
-                  lower: list[float], voxel_size: float, impl: str) -> tuple[Tensor, Tensor]:
-    return triton_module("splat").forward(means, cinv, weight, sem, bounds, shape, lower, voxel_size)
+def _cpp_backward(means: Tensor, cinv: Tensor, weight: Tensor, sem: Tensor, bounds: Tensor, state: Tensor,
+                  grad_out: Tensor, shape: list[int], lower: list[float],
+                  voxel_size: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    grads = [t.new_empty(t.shape) for t in (means, cinv, weight, sem)]
+    _cpp_call(_C_BACKWARD, "splat backward", means, cinv, weight, sem, bounds, shape, lower, voxel_size,
+              state=state.contiguous(), grad_out=grad_out.to(means.dtype).contiguous(),
+              **dict(zip(("g_means", "g_cinv", "g_w", "g_sem"), grads)))
+    return tuple(grads)  # type: ignore[return-value]
 
 
-@_forward_op.register_fake
+# --------------------------------------------------------------------------- custom ops
 def _forward_fake(means: Tensor, cinv: Tensor, weight: Tensor, sem: Tensor, bounds: Tensor, shape: list[int],
                   lower: list[float], voxel_size: float, impl: str) -> tuple[Tensor, Tensor]:
     impl = impl if means.device.type == "cpu" else "triton"  # what the device's kernel runs
     return means.new_empty(*shape, sem.shape[1] + 1), means.new_empty(_state_shape(impl, sem.shape[1], shape))
 
 
-@torch.library.custom_op("vg3s::splat_backward", mutates_args=(), device_types="cpu")
-def _backward_op(means: Tensor, cinv: Tensor, weight: Tensor, sem: Tensor, bounds: Tensor, state: Tensor,
-                 grad_out: Tensor, shape: list[int], lower: list[float], voxel_size: float,
-                 impl: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Gradients of :func:`_forward_op`'s ``out``: ``(g_means, g_cinv, g_weight, g_sem)``."""
-    if impl == "triton":
-        return triton_module("splat").backward(means, cinv, weight, sem, bounds, state, grad_out, shape, lower,
-                                               voxel_size)
-    cpu.require("splat backward", means.dtype, means=means, cinv=cinv, weight=weight, sem=sem, state=state)
-    cpu.require("splat backward", torch.int32, bounds=bounds)
-    args = [t.contiguous() for t in (means, cinv, weight, sem, bounds, state, grad_out.to(means.dtype))]
-    grads = [t.new_empty(t.shape) for t in (means, cinv, weight, sem)]
-    _cpp_call("backward", means, sem, shape, lower, voxel_size, [*args, *grads])
-    return tuple(grads)  # type: ignore[return-value]
-
-
-@_backward_op.register_kernel("cuda")
-def _backward_cuda(means: Tensor, cinv: Tensor, weight: Tensor, sem: Tensor, bounds: Tensor, state: Tensor,
-                   grad_out: Tensor, shape: list[int], lower: list[float], voxel_size: float,
-                   impl: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    return triton_module("splat").backward(means, cinv, weight, sem, bounds, state, grad_out, shape, lower,
-                                           voxel_size)
-
-
-@_backward_op.register_fake
-def _backward_fake(means: Tensor, cinv: Tensor, weight: Tensor, sem: Tensor, bounds: Tensor, state: Tensor,
-                   grad_out: Tensor, shape: list[int], lower: list[float], voxel_size: float,
-                   impl: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    return tuple(t.new_empty(t.shape) for t in (means, cinv, weight, sem))  # type: ignore[return-value]
+def _backward_fake(means: Tensor, cinv: Tensor, weight: Tensor, sem: Tensor, *rest: Any) -> tuple[Tensor, ...]:
+    return tuple(t.new_empty(t.shape) for t in (means, cinv, weight, sem))
 
 
 def _forward_setup(ctx, inputs: tuple, output: tuple[Tensor, Tensor]) -> None:
@@ -136,7 +114,15 @@ def _forward_backward(ctx, grad_out: Tensor, grad_state: Tensor | None):
     return *grads, None, None, None, None, None
 
 
-_forward_op.register_autograd(_forward_backward, setup_context=_forward_setup)
+_TENSORS = "Tensor means, Tensor cinv, Tensor weight, Tensor sem, Tensor bounds"
+_GRID = "int[] shape, float[] lower, float voxel_size, str impl"
+#: forward: ``means [J, 3]``, ``cinv [J, 6]``, ``weight [J]``, ``sem [J, C]`` (one float dtype), ``bounds
+#: [J, 6]`` int32 -> ``(out [X, Y, Z, C + 1], state)``; backward: the gradients of ``out``
+#: ``(g_means, g_cinv, g_weight, g_sem)``
+_FORWARD = Kernel("splat_forward", f"({_TENSORS}, {_GRID}) -> (Tensor, Tensor)", _cpp_forward,
+                  launcher("splat", "forward"), _forward_fake, _forward_setup, _forward_backward)
+_BACKWARD = Kernel("splat_backward", f"({_TENSORS}, Tensor state, Tensor grad_out, {_GRID}) -> "
+                   "(Tensor, Tensor, Tensor, Tensor)", _cpp_backward, launcher("splat", "backward"), _backward_fake)
 
 
 # --------------------------------------------------------------------------- PyTorch reference
@@ -258,6 +244,18 @@ def _sym_matvec(c: Tensor, v: Tensor) -> Tensor:
 
 
 # --------------------------------------------------------------------------- public entry point
+def _reference(means: Tensor, cinv: Tensor, weight: Tensor, sem: Tensor, bounds: Tensor, shape: tuple[int, int, int],
+               lower: tuple[float, float, float], voxel_size: float) -> Tensor:
+    """The PyTorch path of :func:`splat` (any device and float dtype)."""
+    grid = _Grid(tuple(int(v) for v in shape), tuple(float(v) for v in lower), float(voxel_size))
+    return _TorchSplat.apply(*[t.contiguous() for t in (means, cinv, weight, sem, bounds)], grid)
+
+
+OP = OpDecl("splat", "splat", _reference, CPP_DTYPES, TRITON_DTYPES, (_C_FORWARD, _C_BACKWARD, C_STATE_NUMEL),
+            (_FORWARD, _BACKWARD))
+_forward_op, _backward_op = register(OP)
+
+
 def splat(means: Tensor, cinv: Tensor, weight: Tensor, sem: Tensor, bounds: Tensor, shape: tuple[int, int, int],
           lower: tuple[float, float, float], voxel_size: float) -> Tensor:
     """Splat one sample's Gaussians: ``[X, Y, Z, C + 1]`` probabilities (last channel = empty).
@@ -269,9 +267,8 @@ def splat(means: Tensor, cinv: Tensor, weight: Tensor, sem: Tensor, bounds: Tens
         bounds: ``[J, 6]`` int32 half-open voxel boxes ``[x0, x1) x [y0, y1) x [z0, z1)``, clamped to the grid.
         shape, lower, voxel_size: the grid ``(X, Y, Z)``, its lower corner (metres) and the voxel edge.
     """
-    grid = _Grid(tuple(int(v) for v in shape), tuple(float(v) for v in lower), float(voxel_size))
-    impl = resolve("splat", means.device, means.dtype, CPP_DTYPES, TRITON_DTYPES)
-    args = [t.contiguous() for t in (means, cinv, weight, sem, bounds)]
+    impl = resolve(OP.title, means.device, means.dtype, OP.cpp_dtypes, OP.triton_dtypes)
     if impl == "torch":
-        return _TorchSplat.apply(*args, grid)
-    return _forward_op(*args, list(grid.shape), list(grid.lower), grid.voxel_size, impl)[0]
+        return OP.reference(means, cinv, weight, sem, bounds, shape, lower, voxel_size)
+    args = [t.contiguous() for t in (means, cinv, weight, sem, bounds)]
+    return _forward_op(*args, [int(v) for v in shape], [float(v) for v in lower], float(voxel_size), impl)[0]
