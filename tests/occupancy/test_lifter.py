@@ -1,4 +1,5 @@
-"""Distribution-based lifter: inverse-CDF sampling, FPS, pixel rays, pixel targets and loss, placement."""
+"""Distribution-based lifter: inverse-CDF sampling, FPS subsets, pixel rays, pixel targets and loss, placement
+(the FPS op itself: tests/ops/test_fps.py)."""
 
 from __future__ import annotations
 
@@ -18,13 +19,7 @@ from vg3s.occupancy.lifter import (
     pixel_rays,
 )
 from vg3s.occupancy.rig import surround_rig
-from vg3s.ops import checks, kernel_backend
-from vg3s.ops.fps import farthest_point_sampling as _fps
-
-
-def farthest_point_sampling(points: torch.Tensor, counts: torch.Tensor, k: int, backend: str = "auto") -> torch.Tensor:
-    with kernel_backend(backend):
-        return _fps(points, counts, k)
+from vg3s.ops import checks
 
 GRID = VoxelGrid((-10.0, -10.0, -2.0, 10.0, 10.0, 2.0), 1.0)
 IMAGE = (16, 32)
@@ -37,72 +32,6 @@ def test_inverse_cdf_one_hot_and_frequencies() -> None:
     idx = inverse_cdf_sample(probs, torch.Generator().manual_seed(0))
     freq = torch.bincount(idx, minlength=4).float() / 20000
     assert freq[1] == 0 and torch.allclose(freq, torch.tensor([0.1, 0.0, 0.6, 0.3]), atol=0.02)
-
-
-def _naive_fps(points: torch.Tensor, k: int) -> list[int]:
-    chosen = [0]
-    for _ in range(k - 1):
-        d = torch.stack([((points - points[c]) ** 2).sum(-1) for c in chosen]).min(0).values
-        chosen.append(int(d.argmax()))
-    return chosen
-
-
-@pytest.mark.parametrize("backend", ["native", "torch"])
-def test_fps_on_a_line_and_against_naive(backend: str) -> None:
-    line = torch.stack([torch.arange(10.0), torch.zeros(10), torch.zeros(10)], -1)
-    assert farthest_point_sampling(line[None], torch.tensor([10]), 4, backend)[0].tolist() == [0, 9, 4, 2]
-    torch.manual_seed(0)
-    pts = torch.randn(2, 50, 3)
-    counts = torch.tensor([50, 30])  # the second sample only uses its first 30 points
-    idx = farthest_point_sampling(pts, counts, 12, backend)
-    assert idx[0].tolist() == _naive_fps(pts[0], 12)
-    assert idx[1].tolist() == _naive_fps(pts[1, :30], 12)
-    # more picks than points: the exhausted sample repeats chosen points, never padding
-    few = farthest_point_sampling(pts, torch.tensor([50, 5]), 8, backend)
-    assert set(few[1].tolist()) == set(range(5))
-
-
-def test_native_fps_picks_equal_the_torch_loop() -> None:
-    torch.manual_seed(1)
-    pts = torch.randn(3, 4000, 3) * 20
-    counts = torch.tensor([4000, 3500, 1000])
-    assert torch.equal(farthest_point_sampling(pts, counts, 1500, "native"),
-                       farthest_point_sampling(pts, counts, 1500, "torch"))
-
-
-def test_native_fps_split_over_threads_picks_what_one_thread_and_the_torch_loop_pick() -> None:
-    """A lone sample of >= 32 k points is split over the threads (a barrier per pick), here 1, 2 and 3 parts."""
-    torch.manual_seed(2)
-    pts = torch.randn(1, 50000, 3) * 20
-    pts[0, 20000] = pts[0, 45000] = torch.tensor([500.0, 500.0, 500.0])  # a tie across parts: the first wins
-    counts = torch.tensor([50000])
-    threads = torch.get_num_threads()
-    try:
-        picks = []
-        for n in (1, 2, 3):  # 50,000 points allow up to 3 parts of >= 16,384
-            torch.set_num_threads(n)
-            picks.append(farthest_point_sampling(pts, counts, 400, "native"))
-    finally:
-        torch.set_num_threads(threads)
-    assert picks[0][0, 1] == 20000 and 45000 not in picks[0][0, :2].tolist()
-    assert torch.equal(picks[0], picks[1]) and torch.equal(picks[0], picks[2])
-    assert torch.equal(picks[0], farthest_point_sampling(pts, counts, 400, "torch"))
-
-
-@pytest.mark.parametrize("backend", ["native", "torch"])
-def test_fps_rejects_non_finite_points_and_handles_zero_picks(backend: str) -> None:
-    pts = torch.randn(2, 10, 3)
-    counts = torch.tensor([10, 10])
-    assert farthest_point_sampling(pts, counts, 0, backend).shape == (2, 0)
-    with pytest.raises(ValueError, match=r"needs >= 1 point per sample, got counts \[10, 0\]"):
-        farthest_point_sampling(pts, torch.tensor([10, 0]), 3, backend)
-    pts[1, 4, 2] = float("nan")
-    with pytest.raises(ValueError, match="NaN/inf point coordinates"):
-        farthest_point_sampling(pts, counts, 3, backend)
-    with pytest.raises(ValueError, match="k >= 0"):
-        farthest_point_sampling(pts, counts, -1, backend)
-    with checks.finite_checks(False):  # unchecked (a training step): the sample with no point gets point 0
-        assert farthest_point_sampling(pts[:1], torch.tensor([0]), 2, backend).tolist() == [[0, 0]]
 
 
 def test_pixel_rays_project_back_to_pixel_centres() -> None:

@@ -11,7 +11,15 @@ from vg3s.interfaces import ContractError, GaussianSet, VoxelGrid
 from vg3s.occupancy.deformable import Pairs, aggregate
 from vg3s.occupancy.sparse_conv import SubMConv3d, build_rulebook, voxelize
 from vg3s.occupancy.splatting import splat_occupancy
-from vg3s.ops import BACKENDS, cpu, dispatch, get_kernel_backend, kernel_backend, set_kernel_backend
+from vg3s.ops import (
+    BACKENDS,
+    cpu,
+    declarations,
+    dispatch,
+    get_kernel_backend,
+    kernel_backend,
+    set_kernel_backend,
+)
 from vg3s.ops.dropout import dropout
 from vg3s.ops.fps import farthest_point_sampling
 
@@ -109,8 +117,13 @@ def _all_ops(device: torch.device) -> set[str]:
     return mode.names
 
 
-OPS = {"splat_forward", "splat_backward", "deform_sample", "deform_sample_backward", "submconv",
-       "submconv_backward", "dropout", "fps"}
+#: every declared custom op: _all_ops must run each of them
+OPS = {k.name for op in declarations() for k in op.kernels}
+
+
+def test_the_declarations_name_every_op_once() -> None:
+    assert len(OPS) == sum(len(op.kernels) for op in declarations()) >= len(declarations())
+    assert len({op.title for op in declarations()}) == len(declarations())
 
 
 def test_auto_runs_the_cpp_custom_ops_on_cpu_and_torch_runs_none() -> None:
