@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import json
 import logging
-import pickle
-import re
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -33,6 +31,7 @@ from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from vg3s.errors import CheckpointError
+from vg3s.training.checkpoint import torch_load_weights_only
 from vg3s.vfm.hf_layouts import is_transformers_layout, to_official
 
 __all__ = [
@@ -103,46 +102,6 @@ def _unwrap(obj: object, path: Path) -> dict[str, Tensor]:
     if all(k.startswith("module.") for k in state):  # saved from a DistributedDataParallel wrapper
         state = {k[len("module."):]: v for k, v in state.items()}
     return state
-
-
-#: what to do with a VFM checkpoint that holds pickled objects besides tensors
-CONVERT_HINT = ("To use the file, convert it once in an environment where you trust it: load it with "
-                "torch.load(path, weights_only=False), keep only its state dict of tensors (e.g. obj['model'] or "
-                "obj['state_dict']) and save that with torch.save(state_dict, 'NAME.pt') or "
-                "safetensors.torch.save_file(state_dict, 'NAME.safetensors'); then point vfm.weights at the new file.")
-
-
-def torch_load_weights_only(path: Path, remedy: str = CONVERT_HINT, mmap: bool = True) -> object:
-    """``torch.load(path, weights_only=True)`` on the CPU (memory-mapped when ``mmap`` and the file allows it).
-
-    Raises:
-        CheckpointError: vg3s's own one-paragraph message. A file that pickles Python objects other than
-            tensors and plain data is *refused*: the message names the object, says why (unpickling it can
-            run arbitrary code) and ends with ``remedy`` (how to convert the file safely). torch's own text
-            is not forwarded: it advises setting ``weights_only=False``, which vg3s never does. A damaged
-            file gets "corrupt or truncated".
-    """
-    try:
-        if mmap:
-            try:
-                return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-            except RuntimeError as e:  # legacy (non-zip) files cannot be memory-mapped
-                if "mmap" not in str(e):
-                    raise
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many types for damaged files
-        text = str(e)
-        unsafe = re.search(r"GLOBAL ([\w.]+)", text)
-        if isinstance(e, pickle.UnpicklingError) and unsafe:
-            raise CheckpointError(
-                f"refusing to load {path}: it is not a weights-only file -- it pickles the Python object "
-                f"{unsafe.group(1)}, and unpickling objects can run arbitrary code, so vg3s reads checkpoints only "
-                f"with torch.load(weights_only=True) (tensors, numbers, strings, lists, dicts) or safetensors. "
-                f"{remedy}") from e
-        detail = re.search(r"Unsupported operand \d+|PytorchStreamReader failed[^.:]*", text)
-        reason = detail.group(0) if detail else (text.strip().splitlines() or [""])[0][:160]
-        raise CheckpointError(f"could not read checkpoint {path} ({type(e).__name__}: {reason}); the file is corrupt, "
-                              "truncated or not a torch checkpoint -- download or copy it again") from e
 
 
 def read_state_dict(path: str | Path) -> dict[str, Tensor]:

@@ -1,4 +1,5 @@
-"""Warm-up + cosine schedule: timm CosineLRScheduler(warmup_prefix=True) values, peak reached after warm-up."""
+"""Warm-up + cosine schedules: the occupancy training's (timm CosineLRScheduler(warmup_prefix=True) values, peak
+reached after warm-up) and the pretraining's (VGGT's, the rates it always had, bit for bit)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import math
 import pytest
 import torch
 
-from vg3s.engine.lr_schedule import build_scheduler, warmup_cosine_lr
+from vg3s.training.schedule import build_scheduler, vggt_lr_factor, vggt_scheduler, warmup_cosine_lr
 
 
 def _timm_reference(t: int, lr: float, total: int, warmup: int, start: float, ratio: float) -> float:
@@ -63,3 +64,39 @@ def test_bad_schedule_settings_are_named():
         build_scheduler(opt, total_steps=10, warmup_steps=1, warmup_start_lr=0.0, min_lr_ratio=2.0)
     with pytest.raises(ValueError, match="total_steps"):
         build_scheduler(opt, total_steps=0, warmup_steps=1, warmup_start_lr=0.0, min_lr_ratio=0.1)
+
+
+def test_the_old_import_path_still_works():
+    from vg3s.engine import lr_schedule
+
+    assert lr_schedule.build_scheduler is build_scheduler and lr_schedule.warmup_cosine_lr is warmup_cosine_lr
+
+
+def _vggt_reference(step: int, total: int, warmup: float) -> float:
+    # the pretraining loop's own schedule before it moved here, verbatim
+    w = max(1, round(warmup * total))
+    if step < w:
+        return (step + 1) / w
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - w) / max(1, total - w))))
+
+
+@pytest.mark.parametrize(("total", "warmup"), [(1, 0.05), (12, 0.05), (60, 0.05), (1000, 0.05), (50, 0.2), (7, 0.0)])
+def test_the_pretraining_schedule_sets_the_rates_it_always_set(total, warmup):
+    """Every step's rate is exactly ``lr * factor(step)``, as the loop set it by hand before, including a resumed
+    scheduler's."""
+    lr = 3e-3
+    opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=lr)
+    sched = vggt_scheduler(opt, total_steps=total, warmup=warmup)
+    seen = []
+    for step in range(total):
+        assert vggt_lr_factor(step, total, warmup) == _vggt_reference(step, total, warmup)
+        seen.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+        if step == total // 2:  # a resumed run: a fresh optimizer + scheduler loaded from the state dicts
+            state = opt.state_dict(), sched.state_dict()
+            opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=lr)
+            sched = vggt_scheduler(opt, total_steps=total, warmup=warmup)
+            opt.load_state_dict(state[0])
+            sched.load_state_dict(state[1])
+    assert seen == [lr * _vggt_reference(step, total, warmup) for step in range(total)]
