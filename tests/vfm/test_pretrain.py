@@ -187,6 +187,7 @@ def test_resume_after_interrupt_matches_an_uninterrupted_run(tmp_path, cache, mo
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
     assert [h["loss"] for h in _history(straight)] == pytest.approx([h["loss"] for h in _history(resumed)])
+    assert [h["lr"] for h in _history(straight)] == [h["lr"] for h in _history(resumed)]  # the schedule resumed
 
 
 def test_bad_input_gives_clear_errors(tmp_path, cache, capsys):

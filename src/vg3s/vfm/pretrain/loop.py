@@ -8,8 +8,9 @@ a function of ``(seed, step)`` -- the sample order is a per-epoch permutation dr
 initialisation from ``torch.manual_seed(seed)`` -- so a resumed run continues exactly as an
 uninterrupted one would.
 
-The run directory ``out`` receives ``checkpoint.pt`` (backbone + heads + optimizer + step + loss
-history, written atomically every ``ckpt_every`` steps, at the end and on Ctrl-C), ``run.json``
+The schedule is :func:`vg3s.training.schedule.vggt_scheduler`. The run directory ``out`` receives
+``checkpoint.pt`` (backbone + heads + optimizer + schedule + step + loss history, a
+:mod:`vg3s.training.checkpoint` file written durably every ``ckpt_every`` steps, at the end and on Ctrl-C), ``run.json``
 (the config, seeds, losses and timings) and, at the end, the exported backbone (see
 :mod:`vg3s.vfm.pretrain.export`).
 """
@@ -29,8 +30,11 @@ import torch
 from tqdm import tqdm
 
 from vg3s.data.transforms import photometric_distortion
-from vg3s.fileio import atomic_path, atomic_write_text
+from vg3s.errors import CheckpointError
+from vg3s.fileio import atomic_write_text
 from vg3s.interfaces import VFM
+from vg3s.training.checkpoint import load_checkpoint, save_checkpoint
+from vg3s.training.schedule import vggt_scheduler
 from vg3s.vfm.pretrain.data import PoolSpec, ensure_pool, load_pool, point_maps, pose_encoding, temporal_targets
 from vg3s.vfm.pretrain.export import export_backbone
 from vg3s.vfm.pretrain.registry import make_objective
@@ -48,6 +52,8 @@ DEFAULT_OBJECTIVE = {"vggt": "geometry", "dggt": "geometry", "dvgt": "ego-geomet
                      "dinov3": "dinov3-ssl"}
 #: run-directory settings that may change between the pieces of one resumed run
 RESUMABLE_CHANGES = ("out", "cache_dir", "ckpt_every", "log_every")
+#: the format tag of ``checkpoint.pt`` (:mod:`vg3s.training.checkpoint`)
+CHECKPOINT_FORMAT = "vg3s-pretrain-checkpoint"
 
 
 @dataclass
@@ -156,14 +162,6 @@ def make_batch(pool: dict[str, np.ndarray], idx: np.ndarray, image_size: tuple[i
     return out
 
 
-def _lr_factor(step: int, total: int, warmup: float) -> float:
-    """Linear warm-up from ~0 over ``warmup * total`` steps, then cosine to 0 (VGGT's schedule)."""
-    w = max(1, round(warmup * total))
-    if step < w:
-        return (step + 1) / w
-    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - w) / max(1, total - w))))
-
-
 def _batch_indices(step: int, batch: int, n: int, seed: int) -> np.ndarray:
     """Samples of step ``step``: consecutive slices of per-epoch permutations ``rng([seed, epoch])``."""
     flat = np.arange(step * batch, (step + 1) * batch)
@@ -173,35 +171,36 @@ def _batch_indices(step: int, batch: int, n: int, seed: int) -> np.ndarray:
 
 
 class _Checkpointer:
-    """Atomic save / load of the full training state (``torch.load(weights_only=True)``)."""
+    """The run's ``checkpoint.pt``: the full training state of ``model`` / ``opt`` / ``scheduler`` (a
+    :mod:`vg3s.training.checkpoint` file tagged :data:`CHECKPOINT_FORMAT`)."""
 
-    def __init__(self, path: Path) -> None:
-        self.path = path
+    def __init__(self, path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer,
+                 scheduler: torch.optim.lr_scheduler.LRScheduler, cfg: PretrainConfig) -> None:
+        self.path, self.model, self.opt, self.scheduler, self.cfg = path, model, opt, scheduler, cfg
 
-    def save(self, model: torch.nn.Module, opt: torch.optim.Optimizer, step: int, history: list[dict],
-             cfg: PretrainConfig) -> None:
-        state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
-                 "history": history, "config": _jsonable(asdict(cfg))}
-        with atomic_path(self.path) as tmp:
-            torch.save(state, tmp)
+    def save(self, step: int, history: list[dict]) -> None:
+        state = {"model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+                 "scheduler": self.scheduler.state_dict(), "step": step, "history": history,
+                 "config": _jsonable(asdict(self.cfg))}
+        save_checkpoint(self.path, state, fmt=CHECKPOINT_FORMAT)
 
-    def load(self, model: torch.nn.Module, opt: torch.optim.Optimizer, cfg: PretrainConfig) -> tuple[int, list]:
+    def load(self) -> tuple[int, list]:
         """Restore a run; a checkpoint of other settings (any but :data:`RESUMABLE_CHANGES`) is refused naming them."""
         if not self.path.is_file():
             raise FileNotFoundError(f"--resume: no checkpoint at {self.path}; run without --resume to start")
         try:
-            state = torch.load(self.path, map_location="cpu", weights_only=True)
-        except Exception as e:
-            raise RuntimeError(f"--resume: checkpoint {self.path} is corrupt ({type(e).__name__}: {e}); delete "
-                               f"it to start over") from e
-        saved, now = state.get("config", {}), _jsonable(asdict(cfg))
+            state = load_checkpoint(self.path, fmt=CHECKPOINT_FORMAT)
+        except CheckpointError as e:
+            raise CheckpointError(f"--resume: {e}; delete {self.path} to start over") from e
+        saved, now = state.get("config", {}), _jsonable(asdict(self.cfg))
         differ = [f"{k} (checkpoint {saved.get(k)!r}, now {v!r})" for k, v in now.items()
                   if k not in RESUMABLE_CHANGES and saved.get(k) != v]
         if differ:
             raise ValueError(f"--resume: checkpoint {self.path} was trained with other settings: {'; '.join(differ)}. "
                              f"Resume with the checkpoint's settings, or start a new run in another --out")
-        model.load_state_dict(state["model"], strict=True)
-        opt.load_state_dict(state["optimizer"])
+        self.model.load_state_dict(state["model"], strict=True)
+        self.opt.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
         return int(state["step"]), list(state["history"])
 
 
@@ -222,6 +221,36 @@ class _Model(torch.nn.Module):
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         return self.objective(self.vfm, batch)
+
+
+def _update(model: _Model, ckpt: _Checkpointer, batch: dict[str, torch.Tensor], step: int) -> dict[str, torch.Tensor]:
+    """One optimisation step of ``model`` on ``batch`` (the objective's hooks around it); returns the losses."""
+    cfg, objective, opt = ckpt.cfg, model.objective, ckpt.opt
+    objective.begin_step(step, cfg.steps, cfg.seed)
+    losses = model(batch)
+    if not torch.isfinite(losses["loss"]):
+        raise FloatingPointError(f"pretraining loss is {losses['loss'].item()} at step {step}; the last "
+                                 f"good checkpoint is {ckpt.path} -- lower --lr or use --precision float32")
+    opt.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    objective.before_update(step, cfg.steps)
+    opt.step()
+    ckpt.scheduler.step()
+    objective.after_update(model.vfm, step, cfg.steps)
+    return losses
+
+
+def _finish(cfg: PretrainConfig, model: _Model, steps: int, history: list[dict], wall: float) -> PretrainResult:
+    """Export the backbone and write ``run.json``."""
+    out, objective = Path(cfg.out).expanduser(), model.objective
+    backbone = export_backbone(model.vfm, cfg.family, out / f"{cfg.family}-{cfg.variant}-{cfg.objective}.safetensors",
+                               metadata={"objective": cfg.objective, "steps": str(steps),
+                                         "labels_used": str(objective.labels_used).lower()})
+    run = {"config": _jsonable(asdict(cfg)), "pool_key": cfg.pool.key, "steps": steps, "wall_s": round(wall, 1),
+           "labels_used": objective.labels_used, "history": history, "backbone": backbone.name}
+    atomic_write_text(out / "run.json", json.dumps(run, indent=1))
+    return PretrainResult(out, backbone, steps, history, wall, objective.labels_used)
 
 
 def pretrain(cfg: PretrainConfig, resume: bool = False, show_progress: bool = True) -> PretrainResult:
@@ -246,8 +275,9 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, show_progress: bool = Tr
     # the SSL teachers are part of the model (checkpointed, EMA-updated) but not of the optimizer
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.lr,
                             weight_decay=cfg.weight_decay)
-    ckpt = _Checkpointer(out / "checkpoint.pt")
-    step, history = ckpt.load(model, opt, cfg) if resume else (0, [])
+    scheduler = vggt_scheduler(opt, total_steps=cfg.steps, warmup=cfg.warmup)
+    ckpt = _Checkpointer(out / "checkpoint.pt", model, opt, scheduler, cfg)
+    step, history = ckpt.load() if resume else (0, [])
     model.train()
     t0 = time.perf_counter()
     wall_before = history[-1]["wall_s"] if history else 0.0
@@ -259,42 +289,24 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, show_progress: bool = Tr
             idx = anchors[_batch_indices(step, cfg.batch_size, len(anchors), cfg.seed)]
             rng = np.random.default_rng([cfg.seed, step, 1]) if cfg.photometric and not objective.augments else None
             batch = make_batch(pool, idx, spec.image_size, rng, objective.batch_keys, frames)
-            for g in opt.param_groups:
-                g["lr"] = cfg.lr * _lr_factor(step, cfg.steps, cfg.warmup)
-            objective.begin_step(step, cfg.steps, cfg.seed)
-            losses = model(batch)
-            if not torch.isfinite(losses["loss"]):
-                raise FloatingPointError(f"pretraining loss is {losses['loss'].item()} at step {step}; the last "
-                                         f"good checkpoint is {ckpt.path} -- lower --lr or use --precision float32")
-            opt.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            objective.before_update(step, cfg.steps)
-            opt.step()
-            objective.after_update(vfm, step, cfg.steps)
+            lr = opt.param_groups[0]["lr"]  # this step's rate
+            losses = _update(model, ckpt, batch, step)
             step += 1
             for k, v in losses.items():
                 running[k] = running.get(k, 0.0) + float(v.detach())
             if step % cfg.log_every == 0 or step == cfg.steps:
                 count = step % cfg.log_every or cfg.log_every
                 rec = {"step": step, **{k: v / count for k, v in running.items()},
-                       "lr": opt.param_groups[0]["lr"], "wall_s": wall_before + time.perf_counter() - t0}
+                       "lr": lr, "wall_s": wall_before + time.perf_counter() - t0}
                 history.append(rec)
                 running = {}
                 bar.set_postfix(loss=f"{rec['loss']:.4f}")
             bar.update(1)
             if step % cfg.ckpt_every == 0 or step == cfg.steps:
-                ckpt.save(model, opt, step, history, cfg)
+                ckpt.save(step, history)
     except KeyboardInterrupt:
-        ckpt.save(model, opt, step, history, cfg)
+        ckpt.save(step, history)
         bar.close()
         raise
     bar.close()
-    wall = wall_before + time.perf_counter() - t0
-    backbone = export_backbone(vfm, cfg.family, out / f"{cfg.family}-{cfg.variant}-{cfg.objective}.safetensors",
-                               metadata={"objective": cfg.objective, "steps": str(step),
-                                         "labels_used": str(objective.labels_used).lower()})
-    run = {"config": _jsonable(asdict(cfg)), "pool_key": spec.key, "steps": step, "wall_s": round(wall, 1),
-           "labels_used": objective.labels_used, "history": history, "backbone": backbone.name}
-    atomic_write_text(out / "run.json", json.dumps(run, indent=1))
-    return PretrainResult(out, backbone, step, history, wall, objective.labels_used)
+    return _finish(cfg, model, step, history, wall_before + time.perf_counter() - t0)
