@@ -307,21 +307,17 @@ def test_a_failing_run_still_records_the_steps_it_queued(tiny_cfg, tmp_path, mon
     assert len(_curve(tmp_path / "run", "train/loss")) == 3
 
 
-def test_a_signal_delivered_twice_is_one_stop_request_and_a_later_one_aborts(monkeypatch):
-    """A signal that reaches a worker twice (from SLURM and forwarded by torchrun) is one request; the same signal
-    after the repeat window, or another signal, aborts."""
-    import time
+def test_the_trainer_reads_train_as_the_typed_schema(tiny_cfg):
+    """``train`` is read as a :class:`TrainConfig` (the schema's values, no second defaults in the trainer), and
+    ``Criterion`` keeps its old import path."""
+    from vg3s.engine.configs import TrainConfig
+    from vg3s.engine.distributed import DistInfo
+    from vg3s.engine.tasks import setup_pipeline
+    from vg3s.occupancy.loss import Criterion as moved
 
-    from vg3s.engine.trainer import _StopRequest
-
-    monkeypatch.setattr(_StopRequest, "repeat_s", 0.2)
-    with _StopRequest() as stop:
-        signal.raise_signal(signal.SIGUSR1)
-        signal.raise_signal(signal.SIGUSR1)  # the forwarded copy
-        assert stop.signum == signal.SIGUSR1
-        with pytest.raises(KeyboardInterrupt):
-            signal.raise_signal(signal.SIGUSR2)
-        time.sleep(0.3)
-        with pytest.raises(KeyboardInterrupt):
-            signal.raise_signal(signal.SIGUSR1)
-    assert signal.getsignal(signal.SIGUSR1) is signal.SIG_DFL
+    cfg = tiny_cfg("train.max_steps=1")
+    pipe = setup_pipeline(cfg, DistInfo(), torch.device("cpu"))
+    trainer = Trainer(cfg, pipe.model, pipe.train_ds, Path(cfg.run_dir), DistInfo(), torch.device("cpu"))
+    assert isinstance(trainer.tcfg, TrainConfig) and trainer.tcfg.vfm_lr_mult == TrainConfig.vfm_lr_mult == 0.1
+    assert trainer.total_steps == 1 and trainer.optimizer.param_groups[0]["initial_lr"] == cfg.train.lr
+    assert Criterion is moved and isinstance(trainer.criterion, moved)

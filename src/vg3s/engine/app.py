@@ -36,8 +36,8 @@ from vg3s.engine.distributed import broadcast_object, init_distributed, shutdown
 from vg3s.engine.memory import freed_memory_retained
 from vg3s.engine.outputs import attach_log_file, detach_log_file, write_json
 from vg3s.engine.resume import refuse_fresh_start
+from vg3s.engine.signals import deliver_deferred_signals
 from vg3s.engine.tasks import TASKS, seed_everything
-from vg3s.engine.trainer import deliver_deferred_signals
 from vg3s.fileio import atomic_write_text
 from vg3s.ops.dispatch import kernel_backend
 from vg3s.registry import list_plugins

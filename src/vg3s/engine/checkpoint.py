@@ -1,9 +1,8 @@
-"""Checkpoints: trainable parameters plus optimizer, scheduler, progress and RNG states; the checkpoint folder.
+"""Training checkpoints: their layout, the trainable part of the model, and a run's checkpoint / best policy.
 
-A checkpoint is a ``torch.save`` dict made only of tensors, numbers, strings, lists and dicts, so it is
-read back with ``torch.load(weights_only=True)``: a crafted file cannot run code. Frozen VFM weights
-are *not* stored (they come from the VFM's own ``weights`` file), which keeps a demo checkpoint small
-and a paper one free of the 1B-parameter backbone.
+A checkpoint is a :mod:`vg3s.training.checkpoint` file (durable, CRC-checked, weights-only). Frozen VFM weights
+are *not* stored (they come from the VFM's own ``weights`` file), which keeps a demo checkpoint small and a
+paper one free of the 1B-parameter backbone.
 
 Layout::
 
@@ -13,189 +12,50 @@ Layout::
      "progress": {"step": int, "epoch": int, "batch_in_epoch": int, "skipped_steps": int,
                   "best_ssc_miou": float | None, "best_step": int | None},
      "rng": {"torch": ByteTensor, "cuda": [ByteTensor], "numpy": {...}, "python": [...]},
+     "rng_per_rank": [rng, ...],       # every rank's, in rank order ("rng" is rank 0's)
      "config": str}                    # resolved YAML of the run, for mismatch messages
 
-Files are written durably (temporary file, fsync, rename, directory fsync) and checked on reading:
-``torch.save`` stores a CRC-32 per record, which ``torch.load`` does not verify, so :func:`load_checkpoint`
-verifies them first and a truncated or bit-flipped file is reported instead of loaded.
+:class:`RunCheckpoints` writes them for the trainer: the step checkpoints with every rank's RNG state, and
+``best.pt``, which follows the validation SSC mIoU.
 """
 
 from __future__ import annotations
 
 import logging
-import os
-import random
-import re
-import shutil
+import math
 import time
-import zipfile
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
+from omegaconf import DictConfig
 from torch import Tensor, nn
+from torch.optim import Optimizer
+from torch.optim.lr_scheduler import LRScheduler
 
+from vg3s.engine.build import config_diff, resolved_yaml
+from vg3s.engine.distributed import DistInfo
+from vg3s.engine.resume import require_resumable
 from vg3s.errors import CheckpointError
-from vg3s.fileio import atomic_path
-from vg3s.vfm.loading import diff_state, torch_load_weights_only
+from vg3s.training.checkpoint import (
+    FORMAT,
+    PAUSE_ENV,
+    VERSION,
+    CheckpointDir,
+    load_checkpoint,
+    resolve_checkpoint_path,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from vg3s.vfm.loading import diff_state
 
-__all__ = ["CheckpointDir", "save_checkpoint", "load_checkpoint", "resolve_checkpoint_path",
-           "trainable_state_dict", "load_trainable_state", "rng_state", "set_rng_state", "PAUSE_ENV"]
+__all__ = ["CheckpointDir", "CheckpointError", "save_checkpoint", "load_checkpoint", "resolve_checkpoint_path",
+           "trainable_state_dict", "load_trainable_state", "rng_state", "set_rng_state", "PAUSE_ENV", "FORMAT",
+           "VERSION", "TrainState", "RunCheckpoints"]
 
-log = logging.getLogger(__name__)
-
-FORMAT = "vg3s-checkpoint"
-VERSION = 1
-#: test hook: seconds to sleep between writing a checkpoint's temporary file and renaming it (crash tests)
-PAUSE_ENV = "VG3S_TEST_CHECKPOINT_PAUSE_S"
-
-
-# --------------------------------------------------------------------------- files
-def save_checkpoint(path: str | Path, payload: dict[str, Any], *, durable: bool = True) -> Path:
-    """Atomically ``torch.save`` ``payload`` (the format tag is added) to ``path``; fsynced unless ``durable=False``.
-
-    With ``VG3S_TEST_CHECKPOINT_PAUSE_S=SECONDS`` in the environment the writer logs a line and sleeps after
-    the temporary file is complete and before the rename, so a crash test can kill the process inside that
-    window deterministically (``tests/engine/test_crash.py``).
-    """
-    path = Path(path)
-    with atomic_path(path, durable=durable) as tmp:
-        torch.save({"format": FORMAT, "version": VERSION, **payload}, tmp)
-        pause = os.environ.get(PAUSE_ENV)
-        if pause:
-            log.warning("%s=%s: %s written, pausing before renaming it to %s", PAUSE_ENV, pause, tmp.name, path)
-            time.sleep(float(pause))
-    return path
-
-
-def resolve_checkpoint_path(path: str | Path) -> Path:
-    """A checkpoint file from a file path or a run directory (its ``checkpoints/last.pt``)."""
-    p = Path(os.path.expanduser(str(path)))
-    if p.is_dir():
-        for cand in (p / "checkpoints" / "last.pt", p / "last.pt"):
-            if cand.is_file():
-                return cand
-        raise CheckpointError(f"no checkpoint in run directory {p}: expected {p / 'checkpoints' / 'last.pt'}")
-    if not p.is_file():
-        raise CheckpointError(f"checkpoint {p} does not exist; pass a .pt file written by vg3s or its run "
-                              "directory (ckpt=PATH / resume=PATH)")
-    return p
-
-
-def _verify_archive(p: Path) -> None:
-    """Check every record's CRC-32 (``torch.load`` does not): catches truncated and bit-flipped files."""
-    try:
-        with zipfile.ZipFile(p) as z:
-            bad = z.testzip()
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
-        raise CheckpointError(f"cannot read checkpoint {p}: {type(e).__name__}: {e}. It is truncated, corrupt "
-                              "or not a vg3s checkpoint (vg3s writes torch zip archives)") from e
-    if bad is not None:
-        raise CheckpointError(f"checkpoint {p} is corrupt: its record {bad!r} fails the CRC-32 check (a disk or "
-                              "copy error); use an earlier checkpoint")
-
-
-#: why a vg3s checkpoint that pickles objects cannot be one, and what to use instead
-_NOT_OURS = ("vg3s writes its checkpoints from tensors, numbers, strings, lists and dicts only, so this file was "
-             "not written by vg3s or was modified after; use checkpoints/last.pt of a vg3s training run.")
-
-
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Read a vg3s checkpoint with ``torch.load(weights_only=True)`` on the CPU, after checking its CRCs.
-
-    :class:`CheckpointError` (the one of :mod:`vg3s.vfm.loading`) for a missing, damaged or refused file.
-    """
-    p = resolve_checkpoint_path(path)
-    _verify_archive(p)
-    ckpt = torch_load_weights_only(p, remedy=_NOT_OURS, mmap=False)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT or "model" not in ckpt:
-        raise CheckpointError(f"{p} is not a vg3s checkpoint (no '{FORMAT}' tag / 'model' entry)")
-    return ckpt
-
-
-def _link_or_copy(src: Path, dst: Path) -> None:
-    """Make ``dst`` the same file as ``src`` atomically and durably: a hard link, or a copy where links fail."""
-    with atomic_path(dst, durable=True) as tmp:
-        tmp.unlink()
-        try:
-            os.link(src, tmp)
-        except OSError:  # file systems without hard links (some FUSE / object stores)
-            shutil.copyfile(src, tmp)
-
-
-class CheckpointDir:
-    """The ``checkpoints/`` folder of a training run and its retention policy.
-
-    * ``step_00000042.pt``: one file per checkpoint; the ``keep_last`` newest are kept (``None``: all).
-      An older one is deleted only after the new one is durable (fsynced file and directory).
-    * ``last.pt``: the newest checkpoint (a hard link to its step file), the name ``ckpt=RUN_DIR`` reads.
-    * ``best.pt``: the checkpoint with the best validation SSC mIoU so far.
-
-    Hard links fall back to copies on file systems without them. Only rank 0 calls the writing methods.
-    """
-
-    PATTERN = re.compile(r"step_(\d+)\.pt")
-
-    def __init__(self, path: str | Path, keep_last: int | None = 1) -> None:
-        if keep_last is not None and (int(keep_last) != keep_last or int(keep_last) < 1):
-            raise ValueError(f"train.keep_last must be a whole number >= 1 or null (keep every checkpoint), "
-                             f"got {keep_last!r}")
-        self.path = Path(path)
-        self.keep_last = None if keep_last is None else int(keep_last)
-
-    @property
-    def last(self) -> Path:
-        return self.path / "last.pt"
-
-    @property
-    def best(self) -> Path:
-        return self.path / "best.pt"
-
-    def step_path(self, step: int) -> Path:
-        return self.path / f"step_{int(step):08d}.pt"
-
-    def steps(self) -> list[tuple[int, Path]]:
-        """``(step, file)`` of every step checkpoint, newest first."""
-        if not self.path.is_dir():
-            return []
-        found = [(int(m.group(1)), p) for p in self.path.iterdir() if (m := self.PATTERN.fullmatch(p.name))]
-        return sorted(found, reverse=True)
-
-    def save(self, step: int, payload: dict[str, Any]) -> Path:
-        """Write the checkpoint of ``step``, point ``last.pt`` at it, then delete those beyond ``keep_last``."""
-        path = save_checkpoint(self.step_path(step), payload)
-        _link_or_copy(path, self.last)
-        if self.keep_last is not None:
-            for _, old in self.steps()[self.keep_last:]:
-                old.unlink(missing_ok=True)
-        return path
-
-    def save_best(self, step: int, payload: dict[str, Any] | None) -> Path:
-        """``best.pt``: a link to the step file of ``step`` when ``payload`` is ``None``, else a new file."""
-        if payload is None:
-            _link_or_copy(self.step_path(step), self.best)
-        else:
-            save_checkpoint(self.best, payload)
-        return self.best
-
-    def relink_last(self, *, stale: bool = False) -> None:
-        """Point ``last.pt`` at the newest step file, after step files were set aside.
-
-        Without step files ``last.pt`` is kept (a checkpoint of an older vg3s) unless ``stale``: it was a
-        link to a file that has been set aside.
-        """
-        newest = self.steps()
-        if newest:
-            _link_or_copy(newest[0][1], self.last)
-        elif stale:
-            self.last.unlink(missing_ok=True)
-
-    def set_aside(self, path: Path, reason: str) -> Path:
-        """Rename ``path`` to ``<name>.<reason>`` so that no search finds it again (the file is kept)."""
-        target = path.with_name(f"{path.name}.{reason}")
-        os.replace(path, target)
-        return target
+log = logging.getLogger("vg3s")  # the training log's own lines (checkpoint written, resumed from)
 
 
 # --------------------------------------------------------------------------- model state
@@ -230,28 +90,120 @@ def load_trainable_state(model: nn.Module, state: dict[str, Tensor], *, source: 
     model.load_state_dict(state, strict=False)
 
 
-# --------------------------------------------------------------------------- RNG
-def rng_state() -> dict[str, Any]:
-    """Every RNG the training step touches (torch CPU + CUDA, numpy, Python), as weights-only types."""
-    np_state = np.random.get_state()
-    state: dict[str, Any] = {
-        "torch": torch.get_rng_state(),
-        "numpy": {"key": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
-                  "has_gauss": int(np_state[3]), "gauss": float(np_state[4])},
-    }
-    version, internal, gauss_next = random.getstate()
-    state["python"] = {"version": version, "state": list(internal), "gauss_next": gauss_next}
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
+# --------------------------------------------------------------------------- a run's checkpoints
+@dataclass
+class TrainState:
+    """Progress counters saved in every checkpoint."""
+
+    step: int = 0
+    epoch: int = 0
+    batch_in_epoch: int = 0
+    skipped_steps: int = 0
+    best_ssc_miou: float | None = None  # best validation SSC mIoU so far (best.pt) and its step
+    best_step: int | None = None
+    history: dict[str, list[float]] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
+                "skipped_steps": self.skipped_steps, "best_ssc_miou": self.best_ssc_miou, "best_step": self.best_step}
+
+    @classmethod
+    def from_dict(cls, p: dict[str, Any]) -> TrainState:
+        """The counters of a checkpoint's ``progress`` entry (:meth:`as_dict`; no history)."""
+        best = p.get("best_ssc_miou")
+        return cls(int(p["step"]), int(p["epoch"]), int(p["batch_in_epoch"]), int(p["skipped_steps"]),
+                   None if best is None else float(best), None if p.get("best_step") is None else int(p["best_step"]))
+
+    def note_best(self, metrics: dict[str, Any]) -> bool:
+        """Is ``metrics["ssc_miou"]`` a new best? Then it is noted with the current step."""
+        value = float(metrics["ssc_miou"])
+        if not math.isfinite(value) or (self.best_ssc_miou is not None and value <= self.best_ssc_miou):
+            return False
+        self.best_ssc_miou, self.best_step = value, self.step
+        return True
 
 
-def set_rng_state(state: dict[str, Any]) -> None:
-    """Restore :func:`rng_state`'s output."""
-    torch.set_rng_state(state["torch"])
-    n = state["numpy"]
-    np.random.set_state(("MT19937", n["key"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
-    py = state["python"]
-    random.setstate((py["version"], tuple(py["state"]), py["gauss_next"]))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+class RunCheckpoints:
+    """What a training run saves, where, and how it continues from it.
+
+    Args:
+        ckpts: the run's ``checkpoints/`` folder.
+        cfg: the run's config (its resolved YAML goes into every checkpoint).
+        model / optimizer / scheduler: what a checkpoint saves and restores besides the counters and RNG states.
+        dist: the process group; every rank calls :meth:`save` and :meth:`save_best` (they gather the RNG states
+            and wait for the file), rank 0 writes.
+    """
+
+    def __init__(self, ckpts: CheckpointDir, cfg: DictConfig, model: nn.Module, optimizer: Optimizer,
+                 scheduler: LRScheduler, dist: DistInfo) -> None:
+        self.dir, self.cfg, self.model, self.dist = ckpts, cfg, model, dist
+        self.optimizer, self.scheduler = optimizer, scheduler
+        self.last_good: Path | None = None  # the newest checkpoint written by this run (rank 0)
+        self.saved_step, self._saved_best_step = -1, None
+        self.saved_at = time.monotonic()
+
+    def payload(self, state: TrainState, rng_per_rank: list[dict[str, Any]]) -> dict[str, Any]:
+        return {"model": trainable_state_dict(self.model), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "progress": state.as_dict(),
+                "rng": rng_per_rank[0], "rng_per_rank": rng_per_rank, "config": resolved_yaml(self.cfg)}
+
+    def _gather_rng(self) -> list[dict[str, Any]]:
+        """Every rank's RNG state (a collective: all ranks call it)."""
+        if not self.dist.enabled:
+            return [rng_state()]
+        rngs: list[Any] = [None] * self.dist.world_size
+        torch.distributed.all_gather_object(rngs, rng_state())
+        return rngs
+
+    def save(self, state: TrainState) -> Path | None:
+        """Write the checkpoint of ``state.step`` on rank 0 (durable; ``last.pt`` follows) with every rank's RNG
+        state; older checkpoints beyond ``train.keep_last`` are deleted once the new one is on disk."""
+        path = None
+        rngs = self._gather_rng()
+        if self.dist.is_main:
+            path = self.dir.save(state.step, self.payload(state, rngs))
+            self.last_good = self.dir.last
+            log.info("checkpoint: %s (step %d)", path, state.step)
+        self.saved_step, self._saved_best_step = state.step, state.best_step
+        self.saved_at = time.monotonic()
+        if self.dist.enabled:
+            torch.distributed.barrier()
+        return path
+
+    def save_best(self, state: TrainState) -> None:
+        """``best.pt`` for the current weights: a link to this step's checkpoint if there is one, else a new file.
+
+        A checkpoint of this step written before the evaluation is written again first: every checkpoint
+        from the best step on must carry the best metric, which a resumed run compares its evaluations with.
+        """
+        if self.saved_step == state.step and self._saved_best_step != state.best_step:
+            self.save(state)
+        payload = None if self.saved_step == state.step else self.payload(state, self._gather_rng())
+        if self.dist.is_main:
+            path = self.dir.save_best(state.step, payload)
+            log.info("best checkpoint: %s (step %d, val SSC mIoU %.2f)", path, state.step, 100 * state.best_ssc_miou)
+        if self.dist.enabled:
+            torch.distributed.barrier()
+
+    def resume(self, path: str | Path, ckpt: dict[str, Any] | None, steps_per_epoch: int) -> TrainState:
+        """Restore the model, optimizer, scheduler and this rank's RNG from a checkpoint written by :meth:`save`;
+        returns its counters. ``ckpt`` is the file's content when the caller has read it already."""
+        ckpt = load_checkpoint(path) if ckpt is None else ckpt
+        require_resumable(ckpt, path)
+        load_trainable_state(self.model, ckpt["model"], source=f"checkpoint {path}",
+                             config_diff=config_diff(ckpt.get("config"), self.cfg))
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        state = TrainState.from_dict(ckpt["progress"])
+        if state.batch_in_epoch >= steps_per_epoch:
+            state.epoch, state.batch_in_epoch = state.epoch + 1, 0
+        rank = self.dist.rank
+        per_rank = ckpt.get("rng_per_rank") or [ckpt["rng"]]
+        if len(per_rank) != self.dist.world_size:
+            log.warning("checkpoint has RNG states of %d process(es), this run has %d: dropout and sampling "
+                        "continue from rank 0's state, so the run will not match an uninterrupted one exactly",
+                        len(per_rank), self.dist.world_size)
+        set_rng_state(per_rank[rank] if rank < len(per_rank) else per_rank[0])
+        log.info("rank %d resumed from %s at step %d (epoch %d, batch %d)", rank, path, state.step, state.epoch,
+                 state.batch_in_epoch)
+        return state

@@ -9,6 +9,10 @@ takes its checkpoints newest first, then those of its parent up to the step it c
 grandparent's, and so on. So a resumed run that was killed before writing a checkpoint of its own does
 not break the chain: resuming it (or requeueing it in place) finds its parent's checkpoint.
 
+Before training, rank 0 prepares the run directory (:func:`prepare_run_dir`: temporary files of a killed run
+removed, unusable or superseded checkpoints set aside, the lineage recorded) and every rank of a process group
+loads the checkpoint it chose (:func:`agree_on_resume_point`).
+
 A checkpoint that cannot be used (truncated, failing its CRC check, no optimizer / progress state) is
 skipped with a warning and the next older one is tried. A checkpoint of another *configuration* is not
 skipped: loading it fails with the list of differences, as it should.
@@ -23,12 +27,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from vg3s.engine.checkpoint import CheckpointDir, load_checkpoint
+from vg3s.engine.distributed import DistInfo, broadcast_object
 from vg3s.errors import CheckpointError
-from vg3s.fileio import atomic_write_text
+from vg3s.fileio import atomic_write_text, remove_temporaries
+from vg3s.training.checkpoint import CheckpointDir, load_checkpoint
 
 __all__ = ["LINEAGE", "RESUME_KEYS", "ResumePoint", "find_resume_point", "read_lineage", "write_lineage",
-           "run_dir_of", "require_resumable", "refuse_fresh_start"]
+           "run_dir_of", "require_resumable", "refuse_fresh_start", "prepare_run_dir", "agree_on_resume_point"]
 
 log = logging.getLogger(__name__)
 
@@ -172,3 +177,64 @@ def find_resume_point(spec: str | Path, run_dir: str | Path) -> tuple[ResumePoin
                               "pass another run directory or checkpoint file, or leave resume unset to start over")
     log.info("resume=auto: no checkpoint in %s; training starts from scratch", " <- ".join(searched))
     return None, skipped
+
+
+def _set_aside_unusable(ckpts: CheckpointDir, point: ResumePoint | None, skipped: list[tuple[Path, str]],
+                        own: Path) -> list[Path]:
+    """Rename the unusable checkpoints of this run passed over by the search and, when resuming this run at
+    an earlier step (``resume=FILE``), the later ones: never found again. Returns what was set aside."""
+    aside = [path for path, _ in skipped if path.resolve().parent == ckpts.path.resolve() and path.exists()]
+    for path in aside:  # never again: a later search must not pick a corrupt file
+        log.warning("set aside as %s", ckpts.set_aside(path, "corrupt"))
+    if point is not None and point.run_dir == own:  # later steps exist after resume=FILE of an earlier one
+        for s, p in ckpts.steps():
+            if s > point.step:
+                log.warning("%s is after the resume point (step %d): set aside as %s", p, point.step,
+                            ckpts.set_aside(p, "superseded"))
+                aside.append(p)
+    return aside
+
+
+def prepare_run_dir(run_dir: Path, ckpts: CheckpointDir, spec: str | Path | None) -> ResumePoint | None:
+    """Rank 0: clean up after a killed run, choose the resume point of ``resume=spec``, record the lineage.
+
+    Returns the :class:`ResumePoint` or ``None`` (start from scratch; refused when ``run_dir`` already holds
+    checkpoints and ``spec`` is ``None``).
+    """
+    stale = remove_temporaries(ckpts.path) + remove_temporaries(run_dir)
+    if stale:
+        log.warning("removed %d temporary file(s) left by a killed run: %s", len(stale),
+                    ", ".join(p.name for p in stale))
+    own = run_dir.resolve()
+    if spec is None:
+        refuse_fresh_start(run_dir)
+        return None
+    point, skipped = find_resume_point(spec, run_dir)
+    aside = _set_aside_unusable(ckpts, point, skipped, own)
+    if point is not None and point.run_dir != own:
+        if ckpts.steps():
+            raise CheckpointError(f"run directory {run_dir} already holds checkpoints, but resume={spec} "
+                                  f"continues {point.path}; use resume=auto to continue this directory, or "
+                                  "choose another run_name / run_dir")
+        write_lineage(run_dir, point)
+    ckpts.relink_last(stale=bool(aside))
+    return point
+
+
+def agree_on_resume_point(run_dir: Path, ckpts: CheckpointDir, spec: str | Path | None,
+                          dist: DistInfo) -> tuple[str | None, dict[str, Any] | None]:
+    """Where training starts: rank 0 prepares the run directory and broadcasts its choice, so every rank loads
+    the same checkpoint. Returns the checkpoint file (``None``: from scratch) and, on rank 0, its content."""
+    point, error = None, None
+    if dist.is_main:
+        try:
+            point = prepare_run_dir(run_dir, ckpts, spec)
+        except Exception as e:  # noqa: BLE001 - re-raised below, after the other ranks heard of it
+            error = e
+    path, message = broadcast_object((str(point.path) if point else None,
+                                      f"{type(error).__name__}: {error}" if error else None))
+    if error is not None:
+        raise error
+    if message is not None:
+        raise CheckpointError(f"rank 0 could not choose the checkpoint to resume from: {message}")
+    return path, point.ckpt if point is not None else None

@@ -17,7 +17,7 @@ for the depth head (pre-trained with the pixel loss). Here the head reads the ad
 level is bilinearly resized to level ``depth_level`` and concatenated (SECONDFPN concatenates its 4 levels
 at stride 8), then ``ReLU -> Linear(K D, bins + 1)`` as the reference's ``projection``. Sampling is not
 differentiable, so the head is trained by :func:`pixel_distribution_loss` (reference
-``PixelDistributionLoss``, weight 1), which the engine adds to the occupancy loss.
+``PixelDistributionLoss``, weight 1), which :class:`vg3s.occupancy.loss.Criterion` adds to the occupancy loss.
 
 If no pixel survives (e.g. an untrained head putting every argmax on the empty bin), the positions fall
 back to uniform random points in ``pc_range``; the reference would divide by zero there.

@@ -14,22 +14,27 @@ The label set comes from the dataset's :class:`~vg3s.data.labels.LabelSpec`; wit
   (``config/prob/nuscenes_gs25600.py``, 8 decimals; a dataset without weights gets uniform ones);
 * Lovasz-softmax on the same probabilities with the empty class ignored and ``classes='present'``,
   times ``lovasz_weight = 1``.
+
+:class:`Criterion` is the training loss: this occupancy loss plus the lifter's pixel depth loss.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any, Protocol
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from vg3s.data.labels import IGNORE_INDEX, LabelSpec
-from vg3s.interfaces import ContractError
+from vg3s.interfaces import ContractError, MultiViewBatch, VoxelGrid
+from vg3s.occupancy.configs import DecoderConfig
+from vg3s.occupancy.lifter import pixel_distribution_loss
 from vg3s.occupancy.lovasz import lovasz_softmax
 from vg3s.ops import checks
 
-__all__ = ["OccupancyLoss", "reference_class_weights"]
+__all__ = ["OccupancyLoss", "Criterion", "Prediction", "reference_class_weights"]
 
 _CLAMP = 1e-6
 
@@ -103,3 +108,41 @@ class OccupancyLoss(nn.Module):
         lov = lovasz_softmax(p, y, ignore=self.empty_label)
         ce, lov = self.ce_weight * ce, self.lovasz_weight * lov
         return {"loss": ce + lov, "ce": ce, "lovasz": lov}
+
+
+class Prediction(Protocol):
+    """What :class:`Criterion` reads of a model's output (``vg3s.engine.model.ModelOutput``)."""
+
+    probs: Tensor  # [B, X, Y, Z, K] occupancy probabilities
+    depth_logits: Tensor | None  # the lifter's per-pixel depth distribution, with a depth head
+
+
+class Criterion(nn.Module):
+    """Total loss = occupancy loss (lambda_CE * CE + lambda_Lov * Lovasz) + depth_weight * pixel depth loss.
+
+    Occupancy loss: :class:`OccupancyLoss` on the splatted probabilities (reference GaussianFormer-2
+    OccupancyLoss: CE weight 10, Lovasz weight 1). Depth loss: the lifter's ``pixel_distribution_loss``
+    (reference PixelDistributionLoss, weight 1), only with a depth head.
+
+    Args:
+        cfg: the ``model.loss`` node (``ce_weight``, ``lovasz_weight``).
+        decoder_cfg: the ``decoder`` node (``depth_loss_weight``, ``depth_range``).
+        grid / labels: the dataset's voxel grid and label set.
+    """
+
+    def __init__(self, cfg: Any, decoder_cfg: DecoderConfig, grid: VoxelGrid, labels: LabelSpec) -> None:
+        super().__init__()
+        self.occ = OccupancyLoss(labels, ce_weight=float(cfg.ce_weight), lovasz_weight=float(cfg.lovasz_weight))
+        self.depth_weight = float(decoder_cfg.depth_loss_weight)
+        self.decoder_cfg = decoder_cfg
+        self.grid, self.labels = grid, labels
+
+    def forward(self, out: Prediction, batch: MultiViewBatch) -> dict[str, Tensor]:
+        """The loss terms; the occupancy loss sees only the voxels inside ``batch.mask`` (when there is one)."""
+        terms = dict(self.occ(out.probs, batch.scored_occupancy()))
+        if out.depth_logits is not None and self.depth_weight > 0:
+            depth = pixel_distribution_loss(out.depth_logits, batch.occupancy, batch.lidar2img[:, -1], self.grid,
+                                            batch.image_size, self.labels, tuple(self.decoder_cfg.depth_range))
+            terms["depth"] = depth
+            terms["loss"] = terms["loss"] + self.depth_weight * depth
+        return terms
