@@ -6,7 +6,7 @@ import pytest
 from omegaconf import OmegaConf
 from synth_helpers import tiny_grid, tiny_synth
 
-import vg3s.data.synthetic as synthetic
+import vg3s.data.formats.nuscenes.writer as synthetic
 from vg3s.data.builder import build_datasets, native_image_size, voxel_grid
 from vg3s.data.configs import to_data_config
 from vg3s.data.datasets import NuScenesDataConfig, SyntheticDataConfig

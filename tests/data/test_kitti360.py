@@ -229,7 +229,7 @@ def synthetic_kitti(tmp_path_factory):
 @pytest.mark.slow
 def test_synthetic_writer_round_trip(synthetic_kitti):
     from vg3s.data.export import frame_labels_in, generation_range, split_scenes, synthetic_lidar2ego
-    from vg3s.data.kitti360 import _FROM_SYNTHETIC
+    from vg3s.data.formats.kitti360.writer import _FROM_SYNTHETIC
 
     root, synth = synthetic_kitti, SYNTH
     seqs = split_sequences(root, "train")[:1]

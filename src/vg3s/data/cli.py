@@ -1,11 +1,14 @@
 """``python -m vg3s data generate|show|infos|convert-infos`` (also ``python -m vg3s.data.cli ...``).
 
 * ``generate``: write a synthetic dataset with a progress bar, in the nuScenes + SurroundOcc layout (images, info
-  files, SurroundOcc labels; the default), or with ``--format occ3d`` / ``kitti360`` in the Occ3D-nuScenes or
-  SSCBench-KITTI-360 layout (their fixed grids; :mod:`vg3s.data.occ3d`, :mod:`vg3s.data.kitti360`).
+  files, SurroundOcc labels; the default), or with ``--format NAME`` in another format's layout (Occ3D-nuScenes,
+  SSCBench-KITTI-360: their fixed grids).
 * ``show``: render one sample's camera images and a bird's-eye label map into a PNG (``--format`` as generate).
 * ``infos``: build the info files of a raw nuScenes root (needs ``pip install vg3s[nuscenes]``), GaussianFormer's
   layout or with ``--format occ3d`` BEVDet's.
+
+The formats are those of :func:`vg3s.data.formats.dataset_formats` (one package each), so a new format needs no
+change here.
 * ``convert-infos``: turn an mmdet3d / SurroundOcc info file into the GaussianFormer layout vg3s reads.
 
 Bad data ends in one ``error: ...`` line on stderr and exit status 2, never a traceback.
@@ -14,29 +17,19 @@ Bad data ends in one ``error: ...`` line on stderr and exit status 2, never a tr
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
 from vg3s.errors import DataError
-from vg3s.interfaces import VoxelGrid
 
 from .configs import GridConfig, SyntheticConfig
-from .dataset import OccupancyDataset
 from .files import atomic_path
-from .infos import INFO_NAMES, convert_infos_file
-from .kitti360 import KITTI360_PC_RANGE, KITTI360_VOXEL_SIZE, Kitti360Dataset, split_sequences, write_kitti360_synthetic
+from .formats import DEFAULT_FORMAT, ShowOptions, dataset_formats, get_format
+from .formats.nuscenes.infos import convert_infos_file
 from .labels import LabelSpec
-from .nuscenes import INFO_FORMATS, SURROUNDOCC_LABELS, build_nuscenes_infos
-from .occ3d import BEVDET_INFO_NAMES, OCC3D_PC_RANGE, OCC3D_VOXEL_SIZE, Occ3DDataset, write_occ3d_synthetic
-from .synthetic import generate_dataset
 
-__all__ = ["main", "render_sample_figure", "bev_labels", "camera_layout", "FORMATS"]
-
-#: layouts ``data generate`` writes
-FORMATS = ("nuscenes", "occ3d", "kitti360")
-_KITTI_NATIVE = (376, 1408)  # SSCBench's images (MonoScene assumes this size)
+__all__ = ["main", "render_sample_figure", "bev_labels", "camera_layout"]
 
 #: surround-camera display layout: front row left-to-right, back row as seen from behind the car
 _SURROUND = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
@@ -48,6 +41,8 @@ def camera_layout(names: tuple[str, ...]) -> tuple[tuple[str, ...], ...]:
 
 
 def _parser() -> argparse.ArgumentParser:
+    formats = dataset_formats()
+    layouts = "; ".join(f"{f.name}: {f.summary}" for f in formats.values())
     p = argparse.ArgumentParser(prog="vg3s data", description="vg3s data tools")
     sub = p.add_subparsers(dest="command", required=True)
     g = sub.add_parser("generate", help="generate a synthetic surround-view dataset")
@@ -57,22 +52,23 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--num-val", type=int, default=d.num_val)
     g.add_argument("--frames-per-scene", type=int, default=d.frames_per_scene)
     g.add_argument("--seed", type=int, default=d.seed)
-    g.add_argument("--format", choices=FORMATS, default="nuscenes",
-                   help="layout: nuscenes (nuScenes + SurroundOcc labels, the default), occ3d (Occ3D-nuScenes, "
-                        "200 x 200 x 16 ego grid, camera masks), kitti360 (SSCBench-KITTI-360, one camera)")
+    g.add_argument("--format", choices=tuple(formats), default=DEFAULT_FORMAT,
+                   help=f"layout (default {DEFAULT_FORMAT}): {layouts}")
     g.add_argument("--pc-range", type=float, nargs=6, default=None, metavar="M",
                    help=f"label grid of --format nuscenes (default {GridConfig().pc_range})")
     g.add_argument("--voxel-size", type=float, default=None,
                    help="metres, --format nuscenes (default 1.0 = demo grid; 0.5 = paper grid)")
+    sizes = ", ".join(f"{f.name}: {list(f.native_size)}" for f in formats.values() if f.native_size)
     g.add_argument("--native-size", type=int, nargs=2, default=None, metavar=("H", "W"),
-                   help=f"rendered image size (default {d.native_size}; kitti360: {list(_KITTI_NATIVE)}, SSCBench's)")
+                   help=f"rendered image size (default {d.native_size}; {sizes})")
     s = sub.add_parser("show", help="render a sample's cameras and bird's-eye labels to a PNG")
     s.add_argument("--root", required=True, help="dataset root (e.g. the --out of generate)")
-    s.add_argument("--format", choices=FORMATS, default="nuscenes", help="the dataset's layout (as generate)")
+    s.add_argument("--format", choices=tuple(formats), default=DEFAULT_FORMAT,
+                   help="the dataset's layout (as generate)")
     s.add_argument("--split", choices=("train", "val"), default="val")
     s.add_argument("--index", type=int, default=0)
     s.add_argument("--info", default=None, help="info file (default: the split's standard name)")
-    s.add_argument("--occ-dir", default="surroundocc/samples")
+    s.add_argument("--occ-dir", default=ShowOptions.occ_dir)
     s.add_argument("--pc-range", type=float, nargs=6, default=None, metavar="M")
     s.add_argument("--voxel-size", type=float, default=None, help="default: read from the dataset manifest, else 0.5")
     s.add_argument("-o", "--output", required=True, help="PNG to write")
@@ -80,22 +76,13 @@ def _parser() -> argparse.ArgumentParser:
     n.add_argument("--root", required=True)
     n.add_argument("--version", default="v1.0-trainval")
     n.add_argument("--out", default=None, help="directory for the info files (default: the root)")
-    n.add_argument("--format", choices=INFO_FORMATS, default="gaussianformer",
+    n.add_argument("--format", choices=tuple(f.infos for f in formats.values() if f.infos),
+                   default=formats[DEFAULT_FORMAT].infos,
                    help="gaussianformer (data=nuscenes, the default) or occ3d (BEVDet pickles of data=occ3d_nuscenes)")
     c = sub.add_parser("convert-infos", help="convert an mmdet3d / SurroundOcc info file to the GaussianFormer layout")
     c.add_argument("--input", required=True, help="SurroundOcc / BEVFormer info pickle ({'infos': [...], ...})")
     c.add_argument("--output", required=True, help="GaussianFormer-layout info pickle to write")
     return p
-
-
-def _grid_from_manifest(root: Path, pc_range, voxel_size):
-
-    man = root / "manifest.json"
-    if (pc_range is None or voxel_size is None) and man.is_file():
-        split = json.loads(man.read_text())["splits"][0]
-        pc_range = pc_range or split["pc_range"]
-        voxel_size = voxel_size or split["voxel_size"]
-    return VoxelGrid(tuple(pc_range or GridConfig().pc_range), float(voxel_size or GridConfig().voxel_size))
 
 
 def bev_labels(occupancy: np.ndarray, empty_label: int) -> np.ndarray:
@@ -159,22 +146,20 @@ def render_sample_figure(sample: dict, spec: LabelSpec, pc_range: tuple[float, .
 
 
 def _generate(args: argparse.Namespace) -> int:
-    if args.format != "nuscenes" and (args.pc_range is not None or args.voxel_size is not None):
+    fmt = get_format(args.format)
+    if fmt.grid is None and (args.pc_range is not None or args.voxel_size is not None):
         raise DataError(f"--format {args.format} has a fixed label grid; drop --pc-range / --voxel-size")
-    native = args.native_size or (_KITTI_NATIVE if args.format == "kitti360" else SyntheticConfig().native_size)
+    native = args.native_size or fmt.native_size or SyntheticConfig().native_size
     synth = SyntheticConfig(num_train=args.num_train, num_val=args.num_val, frames_per_scene=args.frames_per_scene,
                             seed=args.seed, native_size=list(native))
-    if args.format == "occ3d":
-        root = write_occ3d_synthetic(args.out, synth)
-    elif args.format == "kitti360":
-        root = write_kitti360_synthetic(args.out, synth)
+    write = fmt.load("writer")
+    if fmt.grid is None:
+        root = write(args.out, synth)
     else:
-        grid = GridConfig(pc_range=list(args.pc_range or GridConfig().pc_range),
-                          voxel_size=1.0 if args.voxel_size is None else args.voxel_size)
-        root = generate_dataset(args.out, synth, grid)
-        print(f"wrote a synthetic dataset to {root}; train with data=synthetic data.root={root}")
-        return 0
-    print(f"wrote a synthetic dataset in {args.format} layout to {root}")
+        grid = GridConfig(pc_range=list(args.pc_range or fmt.grid.pc_range),
+                          voxel_size=fmt.grid.voxel_size if args.voxel_size is None else args.voxel_size)
+        root = write(args.out, synth, grid)
+    print(fmt.written.format(root=root, name=fmt.name))
     return 0
 
 
@@ -183,24 +168,19 @@ def _show(args: argparse.Namespace) -> int:
     if not root.is_dir():
         raise DataError(f"dataset root {root} does not exist; generate one with "
                         f"`python -m vg3s data generate --out {root}`")
-    if args.format == "occ3d":
-        grid = VoxelGrid(OCC3D_PC_RANGE, OCC3D_VOXEL_SIZE)
-        ds = Occ3DDataset(root, args.info or BEVDET_INFO_NAMES[args.split], grid)
-    elif args.format == "kitti360":
-        grid = VoxelGrid(KITTI360_PC_RANGE, KITTI360_VOXEL_SIZE)
-        ds = Kitti360Dataset(root, split_sequences(root, args.split), grid)
-    else:
-        grid = _grid_from_manifest(root, args.pc_range, args.voxel_size)
-        ds = OccupancyDataset(root, args.info or INFO_NAMES[args.split], args.occ_dir, grid, SURROUNDOCC_LABELS)
+    options = ShowOptions(info=args.info, occ_dir=args.occ_dir, voxel_size=args.voxel_size,
+                          pc_range=None if args.pc_range is None else tuple(args.pc_range))
+    ds = get_format(args.format).load("reader")(root, args.split, options)
     if not 0 <= args.index < len(ds):
         raise DataError(f"--index {args.index} is outside the {len(ds)} samples of the {args.split} split of {root}")
-    render_sample_figure(ds[args.index], ds.labels, grid.pc_range, args.output)
+    render_sample_figure(ds[args.index], ds.labels, ds.grid.pc_range, args.output)
     print(f"wrote {args.output}")
     return 0
 
 
 def _infos(args: argparse.Namespace) -> int:
-    for split, path in build_nuscenes_infos(args.root, args.version, args.out, args.format).items():
+    fmt = next(f for f in dataset_formats().values() if f.infos == args.format)
+    for split, path in fmt.load("info_builder")(args.root, args.version, args.out, args.format).items():
         print(f"{split}: {path}")
     return 0
 

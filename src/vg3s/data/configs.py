@@ -4,8 +4,8 @@ A dataset is a plugin like a VFM or an adapter: an entry point in the group ``vg
 of :class:`DataConfig`, chosen with ``data=NAME``. The class holds the dataset's settings (its defaults the
 paper's, ``presets["demo"]`` what the demo preset substitutes), names its builder in ``_target_`` (called as
 ``builder(cfg, image_size=(H, W), seed=s)``, returning ``(train, val)`` datasets whose items follow
-:mod:`vg3s.data.dataset`) and answers :meth:`DataConfig.label_spec` (its :class:`~vg3s.data.labels.LabelSpec`)
-and :attr:`DataConfig.native_size`. vg3s's own dataset plugins are in :mod:`vg3s.data.datasets`; this module
+:mod:`vg3s.data.multiview`) and answers :meth:`DataConfig.label_spec` (its :class:`~vg3s.data.labels.LabelSpec`)
+and :attr:`DataConfig.native_size`. vg3s's own dataset plugins are in :mod:`vg3s.data.formats`; this module
 holds the base class, the grid and the synthetic generator's settings.
 
 :func:`to_data_config` turns the composed ``data`` node (or a mapping) into its checked dataclass.
@@ -23,7 +23,8 @@ from vg3s.registry.schema import Node, structured
 if TYPE_CHECKING:
     from .labels import LabelSpec
 
-__all__ = ["GridConfig", "SurroundOccGridConfig", "SyntheticConfig", "DataConfig", "to_data_config"]
+__all__ = ["GridConfig", "SurroundOccGridConfig", "SyntheticConfig", "DataConfig", "to_data_config",
+           "conformance_synthetic"]
 
 @dataclass
 class GridConfig(Node):
@@ -138,6 +139,10 @@ class DataConfig(Node):
         """``(H, W)`` of the images on disk before resize / crop."""
         raise NotImplementedError(f"{type(self).__name__} must define native_size")
 
+    def generate_root(self, show_progress: bool = True) -> str | os.PathLike:
+        """The root of a :attr:`generates_missing_root` dataset, generated if it is missing."""
+        raise NotImplementedError(f"{type(self).__name__} sets generates_missing_root but defines no generate_root()")
+
     def resolved_root(self) -> str | None:
         return None if self.root is None else os.path.expanduser(str(self.root))
 
@@ -159,6 +164,12 @@ class DataConfig(Node):
                             "data=synthetic (generated automatically; `python -m vg3s data generate --format ...` "
                             "writes it in other datasets' layouts)")
         return root
+
+
+def conformance_synthetic(**overrides: Any) -> SyntheticConfig:
+    """The generator settings of the built-in datasets' :meth:`DataConfig.conformance_config`: a few small samples."""
+    return SyntheticConfig(**{"num_train": 2, "num_val": 1, "frames_per_scene": 2, "seed": 5, "native_size": [48, 80],
+                              **overrides})
 
 
 def to_data_config(cfg: Any) -> DataConfig:

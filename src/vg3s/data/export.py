@@ -1,9 +1,9 @@
-"""Shared machinery for writing the synthetic world in other datasets' layouts (Occ3D, SSCBench-KITTI-360).
+"""Shared machinery for writing the synthetic world in the dataset formats' layouts (:mod:`vg3s.data.formats`).
 
 A dataset's label grid lives in its own frame (Occ3D: the ego frame; KITTI-360: the Velodyne frame), given
 here as ``grid2ego [4, 4]``. The world is generated on a lattice through the corners of that grid (so the
 labels are an exact slice of the world, no resampling), and the visibility masks are computed by marching
-rays through the labels with :func:`vg3s.occupancy.rayiou.visible_voxels`:
+rays through the labels with :func:`vg3s.data.rays.visible_voxels`:
 
 * LiDAR visibility of a scene: the 14040 SparseOcc LiDAR rays from the LiDAR position of every key frame
   of the scene (an accumulation over the scene, as Occ3D / SSCBench accumulate sweeps), marched once through
@@ -25,19 +25,22 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vg3s.occupancy.rayiou import visible_voxels
-
 from .configs import SyntheticConfig
 from .files import atomic_path
 from .geometry import yaw_matrix
+from .rays import visible_voxels
 from .render import camera_rays
-from .synthetic import scene_seed
 from .world import LIDAR2EGO_T, LIDAR2EGO_YAW, CameraCalib, Scene, generate_scene
 
-__all__ = ["synthetic_lidar2ego", "generation_range", "split_scenes", "frame_labels_in",
+__all__ = ["scene_seed", "synthetic_lidar2ego", "generation_range", "split_scenes", "frame_labels_in",
            "scene_labels_and_lidar_visibility", "camera_visibility", "frame_timestamp", "write_manifest"]
 
-_BASE_TIME_US = 1_533_000_000_000_000  # key frames 0.5 s apart, like the nuScenes-format generator
+_BASE_TIME_US = 1_533_000_000_000_000  # a nuScenes-era timestamp; key frames 0.5 s apart
+
+
+def scene_seed(base_seed: int, split: str) -> int:
+    """Seed of a split's scenes: train uses ``seed``, val ``seed + 1_000_003`` (disjoint scenes)."""
+    return int(base_seed) + (0 if split == "train" else 1_000_003)
 
 
 def synthetic_lidar2ego() -> np.ndarray:

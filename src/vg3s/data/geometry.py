@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
-    "CAMERA_NAMES", "quat_to_matrix", "matrix_to_quat", "yaw_matrix", "rigid", "sensor_to_global",
+    "CAMERA_NAMES", "quat_to_matrix", "matrix_to_quat", "rotation_quat", "yaw_matrix", "rigid", "sensor_to_global",
     "lidar2img_from_info", "project",
 ]
 
@@ -53,6 +53,11 @@ def matrix_to_quat(r: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
+def rotation_quat(m: np.ndarray) -> list[float]:
+    """The rotation of a ``[4, 4]`` transform as an info file stores it: ``[w, x, y, z]`` Python floats."""
+    return [float(x) for x in matrix_to_quat(m[:3, :3])]
+
+
 def yaw_matrix(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
     """``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (radians)."""
     cz, sz, cy, sy, cx, sx = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
@@ -66,7 +71,7 @@ def rigid(rotation: Any, translation: Any) -> np.ndarray:
     """``[4, 4]`` transform from a quaternion ``(w, x, y, z)`` and a translation ``[3]``.
 
     Anything else raises a :class:`ValueError` (numpy would broadcast a 3-vector rotation into a
-    degenerate matrix); info files are checked field by field before this (:mod:`vg3s.data.infos`).
+    degenerate matrix); info files are checked field by field before this (:mod:`vg3s.data.formats.nuscenes.infos`).
     """
     rot, t = np.asarray(rotation, dtype=np.float64), np.asarray(translation, dtype=np.float64)
     if rot.shape != (4,) or t.shape != (3,):

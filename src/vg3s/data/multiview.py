@@ -1,4 +1,4 @@
-"""The dataset item contract, the shared image pipeline, and the nuScenes / SurroundOcc dataset.
+"""The dataset item contract, the image pipeline every dataset shares, and the batch collation.
 
 Every dataset plugin's datasets (:class:`MultiViewDataset` subclasses, or anything with the same attributes)
 return items that are dicts::
@@ -9,18 +9,11 @@ return items that are dicts::
     mask       [X, Y, Z] bool, optional             (voxels that count in loss and metrics, e.g. Occ3D's camera mask)
     meta       dict (token, scene, index, image files, label file, sizes, flipped; optional ray_origins [n, 3])
 
-:func:`collate_batch` stacks items into a :class:`vg3s.interfaces.MultiViewBatch`. :class:`OccupancyDataset` reads
-camera images + SurroundOcc labels through a GaussianFormer-format info file (nuScenes and the synthetic data).
-
-Frames (``data.num_frames = T``): the ``T - 1`` previous key frames of the same scene feed temporal
-VFMs, oldest first, each camera's ``lidar2img`` taken from the *current* frame's LiDAR to that
-earlier image (``inv(ego2global_cam(t) @ cam2ego @ inv(K)) @ ego2global_lidar(now) @ lidar2ego``: both
-frames' ego poses). At the start of a scene the earliest available key frame is repeated
-(``[f0, f0, f1]`` for frame 1 and ``T = 3``), so the sequence stays in time order; BEVDet4D's
-``get_adj_info`` substitutes the current frame instead, which would put it before its own past.
+:func:`collate_batch` stacks items into a :class:`vg3s.interfaces.MultiViewBatch`. The formats' datasets are in
+:mod:`vg3s.data.formats` (``<name>/reader.py``).
 
 Random augmentation is seeded by ``(seed, epoch, index)`` so results do not depend on worker count or
-order; call :meth:`OccupancyDataset.set_epoch` per epoch. A flip (``data.flip``) is drawn once per
+order; call :meth:`MultiViewDataset.set_epoch` per epoch. A flip (``data.flip``) is drawn once per
 sample and applies to every camera and frame, as the reference's ``rand_flip`` (one ``flip`` in
 ``_sample_augmentation`` for all images of a sample).
 """
@@ -38,13 +31,11 @@ from torch.utils.data import Dataset
 from vg3s.errors import DataError
 from vg3s.interfaces import MultiViewBatch, VoxelGrid
 
-from .files import load_image, load_labels, load_pickle
-from .geometry import CAMERA_NAMES, lidar2img_from_info, sensor_to_global
-from .infos import occ_path_of, validate_infos
+from .files import load_image
 from .labels import LabelSpec
 from .transforms import flip_matrix, photometric_distortion, resize_crop_for
 
-__all__ = ["MultiViewDataset", "OccupancyDataset", "collate_batch"]
+__all__ = ["MultiViewDataset", "collate_batch"]
 
 
 class MultiViewDataset(Dataset):
@@ -127,73 +118,6 @@ class MultiViewDataset(Dataset):
                     arr = photometric_distortion(arr, rng)
                 images[t, s] = arr.transpose(2, 0, 1)
         return images, (ida @ np.asarray(grid2img, dtype=np.float64)).astype(np.float32), flip
-
-
-class OccupancyDataset(MultiViewDataset):
-    """Surround-view images with SurroundOcc occupancy labels through a GaussianFormer-format info file.
-
-    Args:
-        root: dataset root; image file names in the info file are relative to it.
-        info_file: info pickle (absolute, or relative to ``root``).
-        occ_dir: SurroundOcc label directory relative to ``root``; ``None`` loads no labels.
-        labels: the label set (default: nuScenes-SurroundOcc's, :data:`vg3s.data.nuscenes.SURROUNDOCC_LABELS`).
-        grid, image_size, num_frames, photometric, flip, seed: see :class:`MultiViewDataset`.
-    """
-
-    def __init__(self, root: str | os.PathLike, info_file: str | os.PathLike, occ_dir: str | None,
-                 grid: VoxelGrid, labels: LabelSpec | None = None, image_size: tuple[int, int] | None = None,
-                 num_frames: int = 1, photometric: bool = False, flip: bool = False, seed: int = 0) -> None:
-        if labels is None:  # the SurroundOcc format's own label set
-            from .nuscenes import SURROUNDOCC_LABELS
-
-            labels = SURROUNDOCC_LABELS
-        super().__init__(root, grid, labels, image_size, num_frames, photometric, flip, seed)
-        info_path = Path(info_file) if Path(info_file).is_absolute() else self.root / info_file
-        self.info_path = info_path
-        self.infos, metadata = validate_infos(load_pickle(info_path), info_path)
-        # the reference sorts key frames by scene token, then index
-        self.keyframes = sorted(metadata, key=lambda m: (m[0], m[1]))
-        if not self.keyframes:
-            raise DataError(f"info file {info_path} lists no key frames")
-        self.occ_dir = occ_dir
-        first = self.infos[self.keyframes[0][0]][self.keyframes[0][1]]
-        self._set_native_size(self.root / first["data"][CAMERA_NAMES[0]]["filename"], first["token"])
-
-    def __len__(self) -> int:
-        return len(self.keyframes)
-
-    def label_grid(self, index: int) -> torch.Tensor:
-        frame = self.frame(index)
-        return torch.from_numpy(load_labels(occ_path_of(frame, self.root, self.occ_dir), self.grid.shape,
-                                            frame["token"], empty_label=self.labels.empty_label))
-
-    def frame(self, index: int) -> dict[str, Any]:
-        """The info record of key frame ``index``."""
-        scene, idx = self.keyframes[index]
-        return self.infos[scene][idx]
-
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        scene, idx = self.keyframes[index]
-        frames = self.infos[scene]
-        current = frames[idx]
-        token = current["token"]
-        lidar = current["data"]["LIDAR_TOP"]
-        window = [frames[max(idx - (self.num_frames - 1) + t, 0)] for t in range(self.num_frames)]
-        files = [[self.root / f["data"][cam]["filename"] for cam in CAMERA_NAMES] for f in window]
-        native = np.stack([np.stack([lidar2img_from_info(f["data"][cam], lidar) for cam in CAMERA_NAMES])
-                           for f in window])
-        images, l2i, flip = self._views(files, native, self._rng(index), token)
-        occ, occ_file = None, None
-        if self.occ_dir is not None:
-            occ_file = occ_path_of(current, self.root, self.occ_dir)
-            occ = torch.from_numpy(load_labels(occ_file, self.grid.shape, token, empty_label=self.labels.empty_label))
-        meta = {"token": token, "scene": scene, "index": int(idx), "timestamp": current.get("timestamp"),
-                "image_files": [str(p) for row in files for p in row],
-                "occ_file": None if occ_file is None else str(occ_file),
-                "native_size": self.native_size, "image_size": self.image_size, "flipped": flip,
-                "lidar2global": sensor_to_global(lidar)}
-        return {"images": torch.from_numpy(images), "lidar2img": torch.from_numpy(l2i), "occupancy": occ,
-                "meta": meta}
 
 
 def collate_batch(samples: list[dict[str, Any]]) -> MultiViewBatch:

@@ -31,8 +31,8 @@ import numpy as np
 
 from vg3s.errors import DataError
 
+from .formats.nuscenes.labels import SURROUNDOCC_LABELS
 from .geometry import CAMERA_NAMES, yaw_matrix
-from .nuscenes import SURROUNDOCC_LABELS
 
 __all__ = ["EMPTY", "World", "CameraCalib", "Scene", "generate_scene", "nuscenes_rig", "LIDAR2EGO_T"]
 

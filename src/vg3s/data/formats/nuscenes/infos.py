@@ -37,9 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from vg3s.data.geometry import CAMERA_NAMES
 from vg3s.errors import DataError
-
-from .geometry import CAMERA_NAMES
 
 __all__ = ["INFO_NAMES", "OCC_DIR", "frame_record", "info_file", "validate_infos", "occ_path_of",
            "is_mmdet3d_layout", "convert_mmdet3d_infos", "convert_infos_file"]
@@ -285,7 +284,7 @@ def convert_infos_file(src: str | os.PathLike, dst: str | os.PathLike) -> tuple[
 
     The result is validated before it is written (atomically). Returns ``(scenes, key frames)``.
     """
-    from .files import load_pickle, save_pickle
+    from vg3s.data.files import load_pickle, save_pickle
 
     out = convert_mmdet3d_infos(load_pickle(src), src)
     infos, metadata = validate_infos(out, dst)

@@ -1,11 +1,11 @@
-"""Write generated scenes to disk in the real formats, and keep a cache of generated splits.
+"""The synthetic world in the nuScenes + SurroundOcc layout (``data=synthetic``), and the cache of generated roots.
 
 The files are those of the nuScenes + SurroundOcc pipeline, so synthetic data goes through exactly
 the loader real data uses:
 
 * ``samples/<CAM>/<token>__<CAM>__<timestamp>.png`` camera images (nuScenes naming);
 * ``nuscenes_infos_{train,val}_sweeps_occ.pkl`` info files in the GaussianFormer / SelfOcc format
-  (:mod:`vg3s.data.infos`);
+  (:mod:`.infos`);
 * ``surroundocc/samples/<basename of the LIDAR_TOP file>.npy`` labels ``[n, 4] = ix, iy, iz, label``.
 
 No point clouds are written; the ``LIDAR_TOP`` entry only names the file the labels are keyed by.
@@ -27,23 +27,23 @@ from pathlib import Path
 
 import numpy as np
 
+from vg3s.data.configs import DataConfig, GridConfig, SyntheticConfig
+from vg3s.data.export import frame_timestamp, scene_seed
+from vg3s.data.files import atomic_path, save_image, save_labels, save_pickle
+from vg3s.data.geometry import CAMERA_NAMES, rotation_quat
+from vg3s.data.render import render_view
+from vg3s.data.world import Scene, generate_scene
 from vg3s.errors import DataError
 from vg3s.system.host import usable_cpus
 
-from .configs import DataConfig, GridConfig, SyntheticConfig
-from .files import atomic_path, save_image, save_labels, save_pickle
-from .geometry import CAMERA_NAMES, matrix_to_quat
 from .infos import OCC_DIR, frame_record, info_file
-from .nuscenes import SURROUNDOCC_LABELS
-from .render import render_view
-from .world import Scene, generate_scene
+from .labels import SURROUNDOCC_LABELS
 
 __all__ = ["GENERATOR_VERSION", "SplitSpec", "generate_split", "generate_dataset", "ensure_synthetic",
            "cache_key", "scene_seed", "render_frame"]
 
 #: bump when the generator's output changes, so caches are rebuilt
 GENERATOR_VERSION = 4
-_BASE_TIME_US = 1_533_000_000_000_000  # a nuScenes-era timestamp; keyframes 0.5 s apart
 
 
 @dataclass(frozen=True)
@@ -59,11 +59,6 @@ class SplitSpec:
     native_size: tuple[int, int]
 
 
-def scene_seed(base_seed: int, split: str) -> int:
-    """Seed of a split's scenes: train uses ``seed``, val ``seed + 1_000_003`` (disjoint scenes)."""
-    return int(base_seed) + (0 if split == "train" else 1_000_003)
-
-
 def render_frame(scene: Scene, frame: int, pc_range: tuple[float, ...], voxel_size: float
                  ) -> tuple[list[np.ndarray], np.ndarray]:
     """The six ``[H, W, 3]`` uint8 images (``CAMERA_NAMES`` order) and the dense labels of a key frame."""
@@ -71,30 +66,26 @@ def render_frame(scene: Scene, frame: int, pc_range: tuple[float, ...], voxel_si
     return images, scene.frame_labels(frame, pc_range, voxel_size)
 
 
-def _quat(m: np.ndarray) -> list[float]:
-    return [float(x) for x in matrix_to_quat(m[:3, :3])]
-
-
 def _write_scene(scene: Scene, root: Path, spec: SplitSpec, scene_index: int, progress) -> list[dict]:
     frames = []
     for f in range(scene.num_frames):
-        ts = _BASE_TIME_US + (scene_index * 100 + f) * 500_000 + (spec.seed % 1000) * 10**10
+        ts = frame_timestamp(spec.seed, scene_index, f)
         token = f"{scene.token}{f:03d}"
         images, labels = render_frame(scene, f, spec.pc_range, spec.voxel_size)
         ego2global = scene.ego2global(f)
-        pose = {"translation": [float(x) for x in ego2global[:3, 3]], "rotation": _quat(ego2global)}
+        pose = {"translation": [float(x) for x in ego2global[:3, 3]], "rotation": rotation_quat(ego2global)}
         sensors = {}
         for rig, img in zip(scene.rig, images):
             rel = f"samples/{rig.name}/{token}__{rig.name}__{ts}.png"
             save_image(img, root / rel)
             sensors[rig.name] = {"filename": rel, "timestamp": ts, "pose": pose,
                                  "calib": {"translation": [float(x) for x in rig.cam2ego[:3, 3]],
-                                           "rotation": _quat(rig.cam2ego),
+                                           "rotation": rotation_quat(rig.cam2ego),
                                            "camera_intrinsic": rig.intrinsic.tolist()}}
         lidar_rel = f"samples/LIDAR_TOP/{token}__LIDAR_TOP__{ts}.pcd.bin"
         sensors["LIDAR_TOP"] = {"filename": lidar_rel, "timestamp": ts, "pose": pose,
                                 "calib": {"translation": [float(x) for x in scene.lidar2ego[:3, 3]],
-                                          "rotation": _quat(scene.lidar2ego)}}
+                                          "rotation": rotation_quat(scene.lidar2ego)}}
         save_labels(labels, root / OCC_DIR / (os.path.basename(lidar_rel) + ".npy"),
                     empty_label=SURROUNDOCC_LABELS.empty_label)
         frames.append(frame_record(token, ts, scene.token, sensors))

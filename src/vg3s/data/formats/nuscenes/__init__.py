@@ -1,0 +1,2 @@
+"""The nuScenes format: nuScenes cameras with SurroundOcc labels through GaussianFormer info files (``data=nuscenes``,
+``data=synthetic``)."""
