@@ -18,8 +18,8 @@ ray-marching kernel ``lib/dvr/dvr.cu`` (``render_forward``, phase ``test``):
   Voxel-unit origins and ray end points are rounded to float32 and the distance is stored in float32
   before it is scaled to metres, as in the reference; the marching itself is float64.
 
-The metric itself, which marches prediction and ground truth with these rays, is
-:class:`vg3s.occupancy.rayiou.RayIoU`.
+The metric that marches prediction and ground truth with these rays, ``RayIoU``, is the occupancy package's
+(above this one); the data formats use the rays for their visibility masks and RayIoU origins.
 """
 
 from __future__ import annotations

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from vg3s.data.formats.nuscenes.labels import SURROUNDOCC_LABELS
 from vg3s.data.labels import IGNORE_INDEX, LabelSpec
-from vg3s.data.nuscenes import SURROUNDOCC_LABELS
 
 __all__ = ["COARSE_LABELS", "COARSE_OF"]
 
