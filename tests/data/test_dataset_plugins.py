@@ -244,7 +244,7 @@ def test_report_groups_a_dataset_sweep_by_dataset(tmp_path):
 def test_no_nuscenes_class_constant_outside_the_nuscenes_datasets():
     """The nuScenes class names live in the nuScenes-family dataset modules (and the synthetic world that is drawn
     in them); everything else reads a LabelSpec."""
-    allowed = {"data/nuscenes.py", "data/occ3d.py", "data/render.py", "data/world.py"}
+    allowed = {"data/formats/nuscenes/labels.py", "data/formats/occ3d/labels.py", "data/render.py", "data/world.py"}
     pattern = re.compile(r"driveable_surface|construction_vehicle|\b(NUM_SEMANTIC_CLASSES|CLASS_NAMES|EMPTY_LABEL|"
                          r"NOISE_LABEL|MANUAL_CLASS_WEIGHTS)\b")
     offenders = []

@@ -38,7 +38,7 @@ if TYPE_CHECKING:
 
     from .config import Kitti360DataConfig
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("vg3s.data.kitti360")  # the name logging configurations know it by
 
 __all__ = ["Kitti360Frame", "split_sequences", "sscbench_frames", "Kitti360Dataset", "build_kitti360", "open_split"]
 
