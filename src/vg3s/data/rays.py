@@ -88,6 +88,27 @@ def _to_grid_units(points: Tensor, pc_range: Sequence[float], voxel_size: float)
     return ((points.double() - lower) / scale).float().double()
 
 
+def _traversal_start(origin: Tensor, end: Tensor, floor: bool) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(voxel, step, tmax, tdelta)`` of Amanatides-Woo traversals ``origin -> end`` (voxel units, ``[R, 3]``): the
+    first voxel (``trunc``, C++'s ``int()``, or ``floor``), the step per axis, the distance to each axis' first
+    boundary and between its boundaries."""
+    d = (end - origin) / (end - origin).norm(dim=1, keepdim=True)
+    inf = torch.tensor(math.inf, dtype=torch.float64, device=origin.device)
+    v = (torch.floor(origin) if floor else torch.trunc(origin)).long()  # trunc: C++ int(), toward zero
+    step = torch.where(d >= 0, 1, -1)
+    tmax = torch.where(d != 0, (v + (step > 0).long() - origin) / d, inf)
+    tdelta = torch.where(d != 0, step / d, inf)
+    return v, step, tmax, tdelta
+
+
+def _next_crossing(tmax: Tensor) -> tuple[Tensor, Tensor]:
+    """``(axis [R], exit distance [R])`` of each ray's next voxel boundary, ties broken in the order z, y, x as the
+    kernel does."""
+    tx, ty, tz = tmax.unbind(1)
+    axis = torch.where((tx < ty) & (tx < tz), 0, torch.where((tx >= ty) & (ty < tz), 1, 2))
+    return axis, tmax.gather(1, axis[:, None])[:, 0]
+
+
 def _march(occ: Tensor, shape: tuple[int, int, int], grid: Tensor, origin: Tensor, end: Tensor,
            max_steps: int, visited: Tensor | None, floor: bool = False
            ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -107,21 +128,12 @@ def _march(occ: Tensor, shape: tuple[int, int, int], grid: Tensor, origin: Tenso
     dims = torch.tensor(shape, device=dev)
     stride = torch.tensor([shape[1] * shape[2], shape[2], 1], device=dev)
     trash = occ.shape[1]  # index of the spare slot of ``visited``
-    d = (end - origin) / (end - origin).norm(dim=1, keepdim=True)
-    inf = torch.tensor(math.inf, dtype=torch.float64, device=dev)
     # per-ray state, compacted to the live rays from time to time; ``ids`` maps it back to the output rows
-    v = (torch.floor(origin) if floor else torch.trunc(origin)).long()  # trunc: C++ int(), toward zero
-    step = torch.where(d >= 0, 1, -1)
-    tmax = torch.where(d != 0, (v + (step > 0).long() - origin) / d, inf)
-    tdelta = torch.where(d != 0, step / d, inf)
+    v, step, tmax, tdelta = _traversal_start(origin, end, floor)
     block = grid * (shape[0] * shape[1] * shape[2])
     ids = torch.arange(n, device=dev)
-    hit = torch.zeros(n, k, dtype=torch.bool, device=dev)
-    hit_flat = torch.zeros(n, k, dtype=torch.long, device=dev)
-    hit_d = torch.zeros(n, k, dtype=torch.float64, device=dev)
-    last_flat = torch.zeros(n, dtype=torch.long, device=dev)
-    last_d = torch.zeros(n, dtype=torch.float64, device=dev)
-    entered = torch.zeros(n, dtype=torch.bool, device=dev)
+    hit, hit_flat, hit_d = (torch.zeros(n, k, dtype=t, device=dev) for t in (torch.bool, torch.long, torch.float64))
+    last_flat, last_d, entered = (torch.zeros(n, dtype=t, device=dev) for t in (torch.long, torch.float64, torch.bool))
     active = torch.ones(n, dtype=torch.bool, device=dev)
     out = [torch.empty_like(x) for x in (hit, hit_flat, hit_d, last_flat, last_d, entered)]
 
@@ -142,9 +154,7 @@ def _march(occ: Tensor, shape: tuple[int, int, int], grid: Tensor, origin: Tenso
                 x[keep] for x in (ids, v, step, tmax, tdelta, block, hit, hit_flat, hit_d, last_flat, last_d,
                                   entered, inside))
             active = torch.ones(live, dtype=torch.bool, device=dev)
-        tx, ty, tz = tmax.unbind(1)
-        axis = torch.where((tx < ty) & (tx < tz), 0, torch.where((tx >= ty) & (ty < tz), 1, 2))
-        exit_d = tmax.gather(1, axis[:, None])[:, 0]
+        axis, exit_d = _next_crossing(tmax)
         cur = inside & active
         flat = block + (v.clamp(min=0) * stride).sum(dim=1).clamp(max=stride[0] * shape[0] - 1)
         last_flat = torch.where(cur, flat, last_flat)
@@ -160,8 +170,7 @@ def _march(occ: Tensor, shape: tuple[int, int, int], grid: Tensor, origin: Tenso
         hit |= new
         active &= ~hit.all(dim=1)
         sel = torch.nn.functional.one_hot(axis, 3).bool()
-        v = v + torch.where(sel, step, 0)
-        tmax = torch.where(sel, tmax + tdelta, tmax)
+        v, tmax = v + torch.where(sel, step, 0), torch.where(sel, tmax + tdelta, tmax)
     flush(torch.ones(len(ids), dtype=torch.bool, device=dev))
     return tuple(out)  # type: ignore[return-value]
 
