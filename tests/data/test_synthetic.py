@@ -173,7 +173,7 @@ def test_ground_relief_beyond_the_street_flat_under_the_ego_and_closed():
 
 def test_a_cliff_in_the_relief_is_a_closed_wall():
     """A 3-voxel step: the higher column is filled down to just above the lower one's top."""
-    from vg3s.data.world import _Builder
+    from vg3s.data.lattice import WorldBuilder as _Builder
 
     b = _Builder(np.array([0.0, 0.0, -3.0]), (4, 3, 8), 1.0, np.random.default_rng(0))  # ground layer 2
     relief = np.zeros((4, 3), dtype=int)

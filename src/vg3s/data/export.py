@@ -30,7 +30,8 @@ from .files import atomic_path
 from .geometry import yaw_matrix
 from .rays import visible_voxels
 from .render import camera_rays
-from .world import LIDAR2EGO_T, LIDAR2EGO_YAW, CameraCalib, Scene, generate_scene
+from .scene import LIDAR2EGO_T, LIDAR2EGO_YAW, CameraCalib, Scene
+from .world import generate_scene
 
 __all__ = ["scene_seed", "synthetic_lidar2ego", "generation_range", "split_scenes", "frame_labels_in",
            "scene_labels_and_lidar_visibility", "camera_visibility", "frame_timestamp", "write_manifest"]

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .formats.nuscenes.labels import SURROUNDOCC_LABELS
-from .world import EMPTY, Scene, World
+from .scene import EMPTY, Scene, World
 
 __all__ = ["Hits", "cast_rays", "camera_rays", "render_view", "RenderedView", "ALBEDO"]
 

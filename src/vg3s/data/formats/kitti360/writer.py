@@ -21,7 +21,7 @@ from vg3s.data.files import atomic_path, save_image
 from vg3s.data.geometry import yaw_matrix
 from vg3s.data.rays import lidar_ray_directions
 from vg3s.data.render import render_view
-from vg3s.data.world import EMPTY, CameraCalib, Scene
+from vg3s.data.scene import EMPTY, CameraCalib, Scene
 
 from .calib import SSCBENCH_CAM_TO_VELO, SSCBENCH_P, rigid4
 from .labels import (

@@ -32,7 +32,8 @@ from vg3s.data.export import frame_timestamp, scene_seed
 from vg3s.data.files import atomic_path, save_image, save_labels, save_pickle
 from vg3s.data.geometry import CAMERA_NAMES, rotation_quat
 from vg3s.data.render import render_view
-from vg3s.data.world import Scene, generate_scene
+from vg3s.data.scene import Scene
+from vg3s.data.world import generate_scene
 from vg3s.errors import DataError
 from vg3s.system.host import usable_cpus
 

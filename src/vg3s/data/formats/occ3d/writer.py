@@ -23,7 +23,7 @@ from vg3s.data.files import save_image, save_pickle
 from vg3s.data.geometry import rotation_quat
 from vg3s.data.rays import lidar_ray_directions
 from vg3s.data.render import render_view
-from vg3s.data.world import Scene
+from vg3s.data.scene import Scene
 
 from .infos import BEVDET_INFO_NAMES, SPARSEOCC_INFO_NAMES
 from .labels import (
