@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .nuscenes import SURROUNDOCC_LABELS
-from .world import EMPTY, Scene, World
+from .formats.nuscenes.labels import SURROUNDOCC_LABELS
+from .scene import EMPTY, Scene, World
 
 __all__ = ["Hits", "cast_rays", "camera_rays", "render_view", "RenderedView", "ALBEDO"]
 
