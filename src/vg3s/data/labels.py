@@ -22,12 +22,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vg3s.contracts.labels import IGNORE_INDEX
 from vg3s.errors import ContractError
 
 __all__ = ["LabelSpec", "IGNORE_INDEX", "ABSENT_IOU"]
 
-#: the label of voxels that are left out (outside an evaluation mask, or a dataset's "invalid" marker)
-IGNORE_INDEX = 255
 #: ``LabelSpec.absent_iou`` -> the IoU of a class absent from the ground truth (NaN: left out of the mean)
 ABSENT_IOU = {"one": 1.0, "nan": float("nan"), "zero": 0.0}
 
