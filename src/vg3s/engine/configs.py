@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 from omegaconf import II
 
 from vg3s.ops import BACKENDS
-from vg3s.registry.schema import Node
+from vg3s.registry.schema import RUN_NAME_PATTERN, Node
 
 __all__ = ["TASKS", "PRECISIONS", "NAN_POLICIES", "AppConfig", "TrainConfig", "EvalConfig",
            "PredictConfig", "CacheConfig", "ModelConfig", "SplatConfig", "LossConfig", "KernelsConfig",
@@ -294,8 +294,6 @@ class ReportConfig(Node):
 
 
 _DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?|mps|xpu(:\d+)?")
-#: a ``run_name`` is one path component (it becomes ``outputs/runs/NAME``)
-RUN_NAME_PATTERN = r"[A-Za-z0-9_][A-Za-z0-9._-]*"
 _RUN_NAME = re.compile(RUN_NAME_PATTERN)
 
 

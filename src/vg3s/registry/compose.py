@@ -13,7 +13,6 @@ path uses (tests, the API, the subcommands).
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import difflib
 import re
 from typing import Any
@@ -29,7 +28,7 @@ from omegaconf.errors import OmegaConfBaseException
 from vg3s.errors import ConfigError, PluginError, VG3SError
 
 from . import get_plugin, plugin_group
-from .hydra import compose_raw, conf_dir, plugin_problem, register_configs
+from .hydra import compose_raw, conf_dir, plugin_problem, register_configs, root_settings
 from .schema import check, close_match, first_line, validate
 
 __all__ = ["compose", "check_command_line", "expand_seeds"]
@@ -162,12 +161,6 @@ def _primary_defaults() -> dict[str, str]:
     return out
 
 
-def _root_settings() -> set[str]:
-    from vg3s.engine.configs import AppConfig
-
-    return {f.name for f in dataclasses.fields(AppConfig)}
-
-
 def _choice_fix(line: str, plus: bool) -> str:
     """``line`` (a group override as typed) with one leading ``+`` (``plus``) or none."""
     bare = line.lstrip("+")
@@ -269,7 +262,7 @@ def check_command_line(argv: list[str]) -> None:
     except HydraException as e:
         raise ConfigError(first_line(e), what="command line") from None
     groups = _groups()
-    settings = _root_settings()
+    settings = root_settings()
     problems: list[VG3SError | str] = []
     sweeps: list[VG3SError | str] = []
     choices: list[tuple[Any, str]] = []

@@ -32,13 +32,13 @@ from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from vg3s.engine.configs import RUN_NAME_PATTERN
 from vg3s.errors import ConfigError
 
 from . import GROUPS, HYDRA_GROUPS, BrokenPluginError, DuplicatePluginError, _load, get_plugin, list_plugins
+from .schema import RUN_NAME_PATTERN
 
 __all__ = ["conf_dir", "register_configs", "preset_node", "compose_raw", "plugin_problem", "import_path",
-           "PRESET_RESOLVER", "RUN_DIR_RESOLVER", "BUILTIN_NODES"]
+           "PRESET_RESOLVER", "RUN_DIR_RESOLVER", "ROOT_SCHEMA", "BUILTIN_NODES", "root_settings"]
 
 log = logging.getLogger(__name__)
 PRESET_RESOLVER = "vg3s_preset"
@@ -116,9 +116,11 @@ def _interpolate_presets(node: DictConfig, cls: type) -> None:
             _interpolate_presets(sub, sub_cls)
 
 
+#: the root schema: named by its path, like a plugin's config class, as the registry sits below the app
+ROOT_SCHEMA = "vg3s.engine.configs.AppConfig"
 #: vg3s's own nodes, stored like plugins so presets apply: (group or None for a root schema, name, class)
 BUILTIN_NODES = (
-    (None, "vg3s_app", "vg3s.engine.configs.AppConfig"),
+    (None, "vg3s_app", ROOT_SCHEMA),
     ("decoder", "gaussianformer2", "vg3s.occupancy.configs.DecoderConfig"),
 )
 
@@ -152,6 +154,11 @@ def register_configs(cs: ConfigStore | None = None) -> dict[tuple[str, str], str
     for msg in problems.values():
         log.warning(msg)
     return problems
+
+
+def root_settings() -> set[str]:
+    """The top-level keys of the root schema (``task``, ``seed``, ``train``, ...)."""
+    return {f.name for f in dataclasses.fields(import_path(ROOT_SCHEMA))}
 
 
 def plugin_problem(group: str, name: str) -> str | None:

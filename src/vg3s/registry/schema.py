@@ -26,7 +26,11 @@ from omegaconf.errors import OmegaConfBaseException
 
 from vg3s.errors import ConfigError
 
-__all__ = ["Node", "validate", "check", "structured", "unknown_key_problems", "close_match", "first_line"]
+__all__ = ["Node", "validate", "check", "structured", "unknown_key_problems", "close_match", "first_line",
+           "RUN_NAME_PATTERN"]
+
+#: a ``run_name`` is one path component (it becomes ``outputs/runs/NAME``)
+RUN_NAME_PATTERN = r"[A-Za-z0-9_][A-Za-z0-9._-]*"
 
 
 N = TypeVar("N", bound="Node")
