@@ -45,7 +45,7 @@ def _plugins(argv: list[str]) -> int:
 
 #: subcommands implemented elsewhere: name -> module with ``main(argv) -> int`` (imported on use)
 SUBCOMMAND_MODULES = {"data": "vg3s.data.cli", "report": "vg3s.report.cli", "pretrain": "vg3s.vfm.pretrain.cli",
-                      "doctor": "vg3s.system.doctor",
+                      "doctor": "vg3s.engine.doctor",
                       "probe": "vg3s.engine.probe", "weights": "vg3s.vfm.hub_cli", "view": "vg3s.viz.cli"}
 
 

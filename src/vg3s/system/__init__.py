@@ -6,7 +6,9 @@
   support (AVX512-BF16 / AMX / Arm BF16, confirmed by a timed probe cached per CPU), float32 elsewhere.
 * :mod:`~vg3s.system.threads`: passive OpenMP waiting and a thread count that follows the cores this process
   may really use, so a step does not collapse when other processes share the cores.
-* :mod:`~vg3s.system.doctor`: ``python -m vg3s doctor``.
+
+``python -m vg3s doctor``, which reports these facts and times the demo, is :mod:`vg3s.engine.doctor`: it builds a
+model, so it sits above the components this package is below.
 
 :mod:`~vg3s.system.host` and :mod:`~vg3s.system.threads` do not import torch (``threads`` imports it inside
 the functions that need it), so the ``vg3s`` command can set the thread policy before torch is loaded.
