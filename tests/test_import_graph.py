@@ -13,7 +13,7 @@ SRC = Path(vg3s.__file__).resolve().parent
 #: the layers, bottom first (docs/architecture.md draws the same table). A module may import its own package and
 #: the packages of every layer below its own; nothing above, and within its layer only the edges in ALLOWED.
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("base", ("vg3s.errors", "vg3s.fileio")),
+    ("base", ("vg3s.errors", "vg3s.fileio", "vg3s.suggest")),
     ("host", ("vg3s.system", "vg3s.weights")),
     ("contracts", ("vg3s.contracts", "vg3s.interfaces", "vg3s.registry")),
     ("kernels", ("vg3s.ops",)),

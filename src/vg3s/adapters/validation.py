@@ -7,10 +7,10 @@ things wrong sees all three in one run (the torchtune style) instead of fixing t
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from typing import Any, TypeVar
 
 from vg3s.errors import ConfigError
+from vg3s.suggest import close_matches
 
 __all__ = ["Problems"]
 
@@ -43,7 +43,7 @@ class Problems:
         """``cls(**fields)`` with unknown keys recorded as problems (and dropped); ``_target_`` is ignored."""
         known = {f.name for f in dataclasses.fields(cls)} - {"_target_"}  # type: ignore[arg-type]
         for key in sorted(set(fields) - known - {"_target_"}):
-            close = difflib.get_close_matches(key, sorted(known), n=1)
+            close = close_matches(key, known, n=1, cutoff=0.6)
             self.add(key, f"is not a {self.adapter} option; " + (f"did you mean adapter.{close[0]}?" if close
                                                                  else f"options are {', '.join(sorted(known))}"))
         return cls(**{k: v for k, v in fields.items() if k in known})

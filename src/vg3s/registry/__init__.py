@@ -28,13 +28,13 @@ import error. ``VG3S_DISABLE_PLUGIN_AUTOLOAD=1`` keeps only vg3s's own plugins.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import os
 from dataclasses import dataclass
 from functools import cache
 from importlib.metadata import EntryPoint, entry_points
 
 from vg3s.errors import PluginError
+from vg3s.suggest import close_matches, did_you_mean
 
 __all__ = [
     "GROUPS",
@@ -69,9 +69,9 @@ _EP_PREFIX = "vg3s."
 
 class UnknownPluginError(PluginError, KeyError):
     def __init__(self, group: str, name: str, available: list[str]) -> None:
-        close = difflib.get_close_matches(name, available, n=3, cutoff=0.5)
-        hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
-        msg = (f"no {group} plugin named {name!r}.{hint} Available: {', '.join(sorted(available)) or '(none)'}. "
+        close = close_matches(name, available)
+        msg = (f"no {group} plugin named {name!r}.{did_you_mean(close)} "
+               f"Available: {', '.join(sorted(available)) or '(none)'}. "
                f"Run `python -m vg3s plugins` to list plugins with their distributions.")
         super().__init__(msg)
         self.group, self.name, self.available, self.close_matches = group, name, available, close

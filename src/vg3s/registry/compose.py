@@ -13,7 +13,6 @@ path uses (tests, the API, the subcommands).
 from __future__ import annotations
 
 import contextlib
-import difflib
 import re
 from typing import Any
 
@@ -26,6 +25,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from vg3s.errors import ConfigError, PluginError, VG3SError
+from vg3s.suggest import close_matches
 
 from . import get_plugin, plugin_group
 from .hydra import compose_raw, conf_dir, plugin_problem, register_configs, root_settings
@@ -287,7 +287,7 @@ def check_command_line(argv: list[str]) -> None:
             name = str(_values(o)[0])
             if len(problems) > before:  # a bad name: compose with a known one, to find a misplaced '+' as well
                 options = sorted(_group_options(key))
-                name = next(iter(difflib.get_close_matches(name, options, n=1, cutoff=0)), name) if options else name
+                name = next(iter(close_matches(name, options, n=1, cutoff=0)), name) if options else name
             choices.append((o, f"{'++' if o.is_force_add() else '+' if o.is_add() else ''}{key}={name}"))
     cfg = _compose_choices(choices, problems)
     if cfg is None:

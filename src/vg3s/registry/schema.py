@@ -17,7 +17,6 @@ Torch-free.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from collections.abc import Iterable, Mapping
 from typing import Any, TypeVar
 
@@ -25,6 +24,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from vg3s.errors import ConfigError
+from vg3s.suggest import close_matches
 
 __all__ = ["Node", "validate", "check", "structured", "unknown_key_problems", "close_match", "first_line",
            "RUN_NAME_PATTERN"]
@@ -62,7 +62,7 @@ def _nested_problems(node: Node, prefix: str) -> list[str]:
 
 
 def close_match(key: str, options: Iterable[str]) -> str:
-    match = difflib.get_close_matches(key, sorted(options), n=1, cutoff=0.6)
+    match = close_matches(key, options, n=1, cutoff=0.6)
     return f"; did you mean {match[0]}?" if match else ""
 
 

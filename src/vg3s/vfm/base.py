@@ -13,7 +13,6 @@ casts the matmul weights to bf16 once (:meth:`vg3s.interfaces.VFM.apply_compute_
 
 from __future__ import annotations
 
-import difflib
 from collections.abc import Callable, Mapping
 from typing import ClassVar, TypeVar
 
@@ -23,6 +22,7 @@ from torch import Tensor, nn
 from vg3s.errors import ConfigError
 from vg3s.interfaces import VFM, VFMTokens
 from vg3s.ops.checks import check_finite
+from vg3s.suggest import close_matches, did_you_mean
 from vg3s.vfm.hub import resolve_weights
 from vg3s.vfm.loading import CheckpointLayout, load_weights, warn_random_init
 from vg3s.weights import DEMO, RANDOM, default_weights, demo_objective
@@ -77,8 +77,7 @@ def pick_variant(family: str, variant: str, table: Mapping[str, Callable[..., V]
     """``table[variant]`` or a :class:`ValueError` naming the valid variants and close matches."""
     if variant in table:
         return table[variant]
-    close = difflib.get_close_matches(str(variant), list(table), n=3, cutoff=0.5)
-    hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+    hint = did_you_mean(close_matches(variant, table))
     raise ValueError(f"unknown {family} variant {variant!r}.{hint} Choose vfm.variant from: {', '.join(table)}")
 
 
