@@ -31,6 +31,7 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from vg3s.interfaces import VFM, ContractError, VFMSpec, VFMTokens
+from vg3s.vfm.base import IMAGENET_MEAN, IMAGENET_STD
 from vg3s.vfm.hub import resolve_weights
 from vg3s.vfm.loading import CheckpointLayout, check_strict, read_state_dict, select_state, warn_random_init
 from vg3s.weights import RANDOM
@@ -40,8 +41,6 @@ __all__ = ["VARIANTS", "ResNetVariant", "BasicBlock", "Bottleneck", "ResNet", "b
 
 log = logging.getLogger(__name__)
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 #: norm layers that ``norm_eval`` / ``norm_requires_grad`` act on (SyncBN after a DDP conversion)
 _NORMS = (nn.BatchNorm2d, nn.SyncBatchNorm)
 #: ``vfm.memory_format`` values
