@@ -26,11 +26,12 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.distributed as dist
 from torch import Tensor
 
 from vg3s.data.labels import ABSENT_IOU, IGNORE_INDEX, LabelSpec
 from vg3s.interfaces import ContractError
+
+from .counts import CountAccumulator
 
 __all__ = ["OccupancyMetrics", "predict_labels"]
 
@@ -40,7 +41,7 @@ def predict_labels(probs: Tensor) -> Tensor:
     return probs.argmax(-1)
 
 
-class OccupancyMetrics:
+class OccupancyMetrics(CountAccumulator):
     """Streaming confusion sums for SC IoU / SSC mIoU.
 
     ``state()`` is an int64 tensor ``[3, C + 1]`` (rows seen / correct / positive; columns the ``C`` scored
@@ -78,30 +79,6 @@ class OccupancyMetrics:
         occ_g, occ_p = g != spec.empty_label, p != spec.empty_label
         geo = torch.stack([occ_g.sum(), (occ_g & occ_p).sum(), occ_p.sum()])
         self._counts += torch.cat([torch.stack([seen, correct, positive]), geo[:, None]], dim=1).cpu()
-
-    def state(self) -> Tensor:
-        """A copy of the sums ``[3, C + 1]`` (int64)."""
-        return self._counts.clone()
-
-    def load_state(self, state: Tensor) -> None:
-        if tuple(state.shape) != tuple(self._counts.shape):
-            raise ContractError(f"OccupancyMetrics.load_state: expected a {list(self._counts.shape)} tensor, "
-                                f"got {list(state.shape)}")
-        self._counts = state.detach().to("cpu", torch.int64).clone()
-
-    def merge(self, other: OccupancyMetrics) -> None:
-        """Add another accumulator's sums to this one."""
-        self._counts += other._counts
-
-    def all_reduce(self) -> None:
-        """Sum the counts over all processes of the default group (no-op without ``torch.distributed``)."""
-        if not (dist.is_available() and dist.is_initialized()):
-            return
-        t = self._counts
-        if dist.get_backend() == "nccl":
-            t = t.cuda()
-        dist.all_reduce(t)
-        self._counts = t.cpu()
 
     def compute(self) -> dict:
         """``{"sc_iou": float, "ssc_miou": float, "per_class_iou": {name: float}, "absent_classes": [name]}``,

@@ -36,10 +36,11 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-import torch.distributed as dist
 from torch import Tensor
 
 from vg3s.interfaces import ContractError
+
+from .counts import CountAccumulator
 
 __all__ = [
     "RAYIOU_THRESHOLDS", "OCC3D_PC_RANGE", "OCC3D_VOXEL_SIZE", "MAX_STEPS", "lidar_ray_directions",
@@ -263,7 +264,7 @@ def visible_voxels(occupied: Tensor, origins: Tensor, directions: Tensor, pc_ran
 
 
 # --------------------------------------------------------------------------- the metric
-class RayIoU:
+class RayIoU(CountAccumulator):
     """Streaming RayIoU (SparseOcc) over a data set.
 
     Args:
@@ -324,26 +325,6 @@ class RayIoU:
             same = lp == lg
             rows += [torch.bincount(lg[same & c], minlength=n) for c in close]
             self._counts += torch.stack(rows).cpu()
-
-    def state(self) -> Tensor:
-        return self._counts.clone()
-
-    def load_state(self, state: Tensor) -> None:
-        if tuple(state.shape) != tuple(self._counts.shape):
-            raise ContractError(f"RayIoU.load_state: expected a {list(self._counts.shape)} tensor, got "
-                                f"{list(state.shape)}")
-        self._counts = state.detach().to("cpu", torch.int64).clone()
-
-    def merge(self, other: RayIoU) -> None:
-        self._counts += other._counts
-
-    def all_reduce(self) -> None:
-        """Sum the counts over the processes of the default group (no-op without ``torch.distributed``)."""
-        if not (dist.is_available() and dist.is_initialized()):
-            return
-        t = self._counts.cuda() if dist.get_backend() == "nccl" else self._counts
-        dist.all_reduce(t)
-        self._counts = t.cpu()
 
     def compute(self) -> dict:
         """``{"rayiou", "rayiou@<t>" per threshold, "per_class": {name: {"@<t>": iou}}}`` in percent (NaN-means
