@@ -115,3 +115,33 @@ def test_the_seeds_shorthand():
                           (["-m", "+experiment=table3", "seeds=2", "seed=4"], "give either seeds=N")):
         with pytest.raises(ConfigError, match=re.escape(message)):
             check_command_line(argv)
+
+
+def test_a_bad_vfm_variant_and_adapter_value_are_reported_with_the_other_problems():
+    """The VFM and adapter configs are schema nodes: their value rules run at composition, all at once."""
+    import pytest
+
+    from vg3s.errors import ConfigError
+    from vg3s.registry.compose import check_command_line
+
+    with pytest.raises(ConfigError) as e:
+        check_command_line(["+vfm=vggt", "+adapter=hgfa", "vfm.variant=tinyy", "adapter.dropout=1.5",
+                            "train.lr=-1"])
+    problems = e.value.errors
+    assert "vfm.variant: unknown variant 'tinyy'. Did you mean 'tiny'? Choose one of: tiny, deep, small, " \
+           "vggt-1b" in problems
+    assert "adapter.dropout: must be in [0, 1), got 1.5" in problems
+    assert any(p.startswith("train.lr: ") for p in problems)
+
+
+def test_each_vfm_config_lists_the_variants_its_builder_knows():
+    import importlib
+
+    from vg3s.registry import list_plugins, load_config_class
+
+    builtin = [p for p in list_plugins("vfm") if p.dist == "vg3s"]
+    assert len(builtin) >= 6
+    for plugin in builtin:
+        cls = load_config_class("vfm", plugin.name)
+        module = importlib.import_module(cls._target_.rpartition(".")[0])
+        assert cls.variants == tuple(module.VARIANTS), plugin.name

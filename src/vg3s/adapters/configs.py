@@ -9,9 +9,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+from vg3s.registry.schema import Node
+
 
 @dataclass
-class HGFAConfig:
+class HGFAConfig(Node):
     """Hierarchical Geometric Feature Adapter (GATF -> TATR -> LSFP), paper section III-D.
 
     Per-group lists (``rho``, ``hidden_dims``, ``taus``) are ``None`` by default: they are then
@@ -52,9 +54,27 @@ class HGFAConfig:
     dropout: float = 0.1
     presets: ClassVar[dict[str, dict[str, Any]]] = {"demo": {"hidden_dims_schedule": [96, 64, 48, 32]}}
 
+    def problems(self) -> list[str]:
+        """The rules that need no VFM spec (those that do, e.g. ``groups`` dividing its depth, are
+        :func:`vg3s.adapters.plan.plan_hgfa`'s)."""
+        out = [f"{name}: must be true or false, got {flag!r}"
+               for name, flag in (("gatf", self.gatf), ("tatr", self.tatr), ("lsfp", self.lsfp))
+               if not isinstance(flag, bool)]
+        if not (isinstance(self.dropout, (int, float)) and 0.0 <= self.dropout < 1.0):
+            out.append(f"dropout: must be in [0, 1), got {self.dropout!r}")
+        if not (isinstance(self.gatf_hidden_ratio, (int, float)) and self.gatf_hidden_ratio > 0):
+            out.append(f"gatf_hidden_ratio: must be > 0 (GATF MLP hidden width = ratio * D_V), got "
+                       f"{self.gatf_hidden_ratio!r}")
+        if not (isinstance(self.se_reduction, int) and self.se_reduction >= 1):
+            out.append(f"se_reduction: must be a positive integer (SENet uses 16), got {self.se_reduction!r}")
+        if not (isinstance(self.dw_kernel, int) and self.dw_kernel >= 1 and self.dw_kernel % 2 == 1):
+            out.append("dw_kernel: must be a positive odd integer so the depth-wise conv keeps the grid size, got "
+                       f"{self.dw_kernel!r}")
+        return out
+
 
 @dataclass
-class DPTConfig:
+class DPTConfig(Node):
     """VGGT-style DPT reassembly + RefineNet fusion (the paper's "w/o HGFA" row, Table 3).
 
     Attributes:
@@ -73,7 +93,7 @@ class DPTConfig:
 
 
 @dataclass
-class FPNConfig:
+class FPNConfig(Node):
     """GaussianFormer-2's FPN neck for the ResNet baseline (last three stages, 4 outputs, strides 8..64).
 
     Attributes:

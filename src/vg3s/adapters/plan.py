@@ -154,16 +154,8 @@ def plan_hgfa(spec: VFMSpec, out_dim: int, fields: dict[str, Any]) -> HGFAPlan:
                   f"scale factors {tau_v} must be non-increasing (the pyramid runs finest first, shallow "
                   f"groups at the finest scale); sort them, e.g. {sorted(tau_v, reverse=True)}")
 
-    for name, flag in (("gatf", cfg.gatf), ("tatr", cfg.tatr), ("lsfp", cfg.lsfp)):
-        p.require(isinstance(flag, bool), name, f"must be true or false, got {flag!r}")
-    p.require(isinstance(cfg.dropout, (int, float)) and 0.0 <= cfg.dropout < 1.0, "dropout",
-              f"must be in [0, 1), got {cfg.dropout!r}")
-    p.require(isinstance(cfg.gatf_hidden_ratio, (int, float)) and cfg.gatf_hidden_ratio > 0, "gatf_hidden_ratio",
-              f"must be > 0 (GATF MLP hidden width = ratio * D_V), got {cfg.gatf_hidden_ratio!r}")
-    p.require(isinstance(cfg.se_reduction, int) and cfg.se_reduction >= 1, "se_reduction",
-              f"must be a positive integer (SENet uses 16), got {cfg.se_reduction!r}")
-    p.require(isinstance(cfg.dw_kernel, int) and cfg.dw_kernel >= 1 and cfg.dw_kernel % 2 == 1, "dw_kernel",
-              f"must be a positive odd integer so the depth-wise conv keeps the grid size, got {cfg.dw_kernel!r}")
+    for problem in cfg.problems():  # the rules that need no VFM (composition checks them too)
+        p.add(None, f"adapter.{problem}")
     p.require(isinstance(out_dim, int) and out_dim >= 1, None,
               f"the decoder width D (model.dim) must be a positive integer, got {out_dim!r}")
     p.raise_if_any()

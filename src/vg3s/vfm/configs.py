@@ -9,6 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+from vg3s.registry.schema import Node
+from vg3s.suggest import close_matches, did_you_mean
+
 _DEMO: dict[str, dict[str, Any]] = {"demo": {"variant": "tiny"}}
 # VGGT (the demo's default VFM), DVGT, DINOv2 and DINOv3: the N = 12 `deep` variants with their shipped weights
 # (3D-supervised, over frames, self-supervised), so that HGFA's K = 4 groups fuse 3 layers each (at N = 4 GATF has
@@ -17,8 +20,9 @@ _DEMO_DEEP_PRETRAINED: dict[str, dict[str, Any]] = {"demo": {"variant": "deep", 
 
 
 @dataclass
-class VFMConfigBase:
-    """Fields every built-in VFM shares.
+class VFMConfigBase(Node):
+    """Fields every built-in VFM shares, and the check of ``variant`` against :attr:`variants` (so a typo is one of
+    the problems the command line reports together, before anything is built).
 
     Attributes:
         weights: path of an official checkpoint (``.pt``, ``.pth`` or ``.safetensors``; for DINOv2 / DINOv3 also a
@@ -40,6 +44,16 @@ class VFMConfigBase:
     frozen: bool = True
     compute_dtype: str = "auto"
     grad_checkpoint: bool = False
+    #: the ``variant`` names the builder knows (its module's ``VARIANTS``, in that order); ``()`` leaves the check
+    #: to the builder
+    variants: ClassVar[tuple[str, ...]] = ()
+
+    def problems(self) -> list[str]:
+        variant = getattr(self, "variant", None)
+        if not self.variants or variant in self.variants:
+            return []
+        hint = did_you_mean(close_matches(str(variant), self.variants))
+        return [f"variant: unknown variant {variant!r}.{hint} Choose one of: {', '.join(self.variants)}"]
 
 
 @dataclass
@@ -52,6 +66,7 @@ class VGGTConfig(VFMConfigBase):
 
     _target_: str = "vg3s.vfm.vggt.build_vggt"
     variant: str = "vggt-1b"
+    variants: ClassVar[tuple[str, ...]] = ("tiny", "deep", "small", "vggt-1b")
     presets: ClassVar[dict[str, dict[str, Any]]] = _DEMO_DEEP_PRETRAINED
 
 
@@ -64,6 +79,7 @@ class DGGTConfig(VFMConfigBase):
 
     _target_: str = "vg3s.vfm.dggt.build_dggt"
     variant: str = "dggt"
+    variants: ClassVar[tuple[str, ...]] = ("tiny", "deep", "small", "dggt")
     presets: ClassVar[dict[str, dict[str, Any]]] = _DEMO
 
 
@@ -76,6 +92,7 @@ class DVGTConfig(VFMConfigBase):
 
     _target_: str = "vg3s.vfm.dvgt.build_dvgt"
     variant: str = "dvgt-1"
+    variants: ClassVar[tuple[str, ...]] = ("tiny", "deep", "small", "dvgt-1")
     presets: ClassVar[dict[str, dict[str, Any]]] = _DEMO_DEEP_PRETRAINED
 
 
@@ -89,6 +106,10 @@ class DINOv2Config(VFMConfigBase):
 
     _target_: str = "vg3s.vfm.dinov2.build_dinov2"
     variant: str = "vitl14_reg"
+    variants: ClassVar[tuple[str, ...]] = (
+        "tiny", "deep", "small", "vits14", "vitb14", "vitl14", "vitg14", "vits14_reg", "vitb14_reg", "vitl14_reg",
+        "vitg14_reg",
+    )
     presets: ClassVar[dict[str, dict[str, Any]]] = _DEMO_DEEP_PRETRAINED
 
 
@@ -102,6 +123,9 @@ class DINOv3Config(VFMConfigBase):
 
     _target_: str = "vg3s.vfm.dinov3.build_dinov3"
     variant: str = "vitl16"
+    variants: ClassVar[tuple[str, ...]] = (
+        "tiny", "deep", "small", "vits16", "vits16plus", "vitb16", "vitl16", "vitl16plus", "vith16plus", "vit7b16",
+    )
     presets: ClassVar[dict[str, dict[str, Any]]] = _DEMO_DEEP_PRETRAINED
 
 
@@ -125,6 +149,7 @@ class ResNetConfig(VFMConfigBase):
 
     _target_: str = "vg3s.vfm.resnet.build_resnet"
     variant: str = "resnet101"
+    variants: ClassVar[tuple[str, ...]] = ("resnet18", "resnet34", "resnet50", "resnet101", "resnet152", "tiny")
     frozen: bool = False
     compute_dtype: str = "float32"
     frozen_stages: int = 1
