@@ -29,7 +29,7 @@ ALLOWED: dict[tuple[str, str], str] = {
     ("vg3s.viz", "vg3s.data"): "the exports read the label colours and the camera layout",
     ("vg3s.testing", "vg3s.data"): "check_dataset builds and collates the dataset it checks",
     ("vg3s.vfm.pretrain", "vg3s.data"): "pretraining renders its views from the synthetic world",
-    ("vg3s.engine", "vg3s.report.tables"): "evaluation prints its metrics with the report's table formatter",
+    ("vg3s.engine", "vg3s.report.render"): "evaluation prints its metrics with the report's Markdown table formatter",
 }
 
 # --- known exceptions: imports that break the contract and are being moved; delete each entry with its import

@@ -27,7 +27,7 @@ from vg3s.engine.distributed import all_reduce_sum
 from vg3s.interfaces import MultiViewBatch, VoxelGrid
 from vg3s.occupancy.metrics import OccupancyMetrics
 from vg3s.occupancy.rayiou import RayIoU
-from vg3s.report.tables import markdown_table
+from vg3s.report.render import markdown_table
 
 __all__ = ["evaluate_model", "evaluate_predictor", "evaluate_labels", "label_batches", "most_frequent_label_map",
            "metrics_summary", "format_table"]
