@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 
-from vg3s.system.doctor import main
+from vg3s.engine.doctor import main
 from vg3s.system.host import host_info
 from vg3s.system.precision import resolve_compute_dtype
 
