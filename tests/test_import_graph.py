@@ -17,6 +17,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("host", ("vg3s.system", "vg3s.weights")),
     ("contracts", ("vg3s.contracts", "vg3s.interfaces", "vg3s.registry")),
     ("kernels", ("vg3s.ops",)),
+    ("training", ("vg3s.training",)),
     ("components", ("vg3s.data", "vg3s.vfm", "vg3s.adapters", "vg3s.occupancy", "vg3s.viz", "vg3s.testing")),
     ("app", ("vg3s.engine", "vg3s.report")),
     ("top", ("vg3s.api", "vg3s.__main__", "vg3s")),
@@ -26,6 +27,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
 ALLOWED: dict[tuple[str, str], str] = {
     ("vg3s.interfaces", "vg3s.contracts"): "the public names of the contract modules, re-exported",
     ("vg3s.occupancy", "vg3s.data.labels"): "the lifter, the loss and the metrics read the dataset's label set",
+    ("vg3s.occupancy.rayiou", "vg3s.data.rays"): "RayIoU marches the LiDAR rays the datasets cast",
     ("vg3s.viz", "vg3s.data"): "the exports read the label colours and the camera layout",
     ("vg3s.testing", "vg3s.data"): "check_dataset builds and collates the dataset it checks",
     ("vg3s.vfm.pretrain", "vg3s.data"): "pretraining renders its views from the synthetic world",
@@ -33,9 +35,7 @@ ALLOWED: dict[tuple[str, str], str] = {
 }
 
 # --- known exceptions: imports that break the contract and are being moved; delete each entry with its import
-KNOWN: dict[tuple[str, str], str] = {
-    ("vg3s.data", "vg3s.occupancy.rayiou"): "the Occ3D / KITTI-360 formats and the export compute ray depths",
-}
+KNOWN: dict[tuple[str, str], str] = {}
 # --- end of the known exceptions
 
 
