@@ -189,7 +189,7 @@ def test_a_training_step_reads_nothing_back_between_checked_steps(tiny_cfg, monk
     reads.clear()
     trainer.state.step = 2
     trainer.train_step(batch)
-    assert {f for f, _ in set(reads) - host} >= {"vg3s/ops/checks.py"}
+    assert {f for f, _ in set(reads) - host} >= {"vg3s/contracts/checks.py"}
     assert row.shape == (len(trainer.loss_keys) + 2,) and trainer.loss_keys[0] == "loss"
     # the host-side label check still catches a bad label on an unchecked step (a device-side assert on CUDA)
     batch.occupancy[0, 0, 0, 0] = 99

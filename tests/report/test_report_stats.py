@@ -56,7 +56,9 @@ def multirun_yaml(sweep: Path, task: list[str]) -> None:
 #   d = 7, se = sqrt(4/3 + 1/3) = 1.29099, df = (5/3)^2 / ((4/3)^2/2 + (1/3)^2/2) = 2.94118,
 #   t_{0.975, 2.94118} = 3.21876 -> CI 7 -+ 4.15540 = [2.84460, 11.15540]; t = 5.42218, p = 0.012953 (resolved)
 # mIoU hgfa 10, 11, 12 (mean 11, std 1); meanpool 10.5, 11.5, 13.5 (mean 11.8333, std 1.52753):
-#   d = 0.83333, se = 1.05409, df = 3.44828, t_{0.975} = 2.96073 -> CI [-2.28755, 3.95422]; t = 0.79057, p = 0.47999
+#   d = 0.83333, se = 1.05409, df = 3.44828, t_{0.975} = 2.96073 -> CI [-2.28755, 3.95422]; t = 0.79057, p = 0.47999;
+#   pooled sd sqrt((1.52753^2 + 1) / 2) = 1.29099, effect 0.64550: 80 % power at n = 39 per row (the normal
+#   approximation 2 (z_0.975 + z_0.8)^2 / 0.6455^2 = 37.7, plus about one for the t distribution)
 SC = {"hgfa": (30, 32, 34), "meanpool": (38, 39, 40)}
 MIOU = {"hgfa": (10, 11, 12), "meanpool": (10.5, 11.5, 13.5)}
 
@@ -93,7 +95,7 @@ def test_hand_computed_welch_statistics():
     c = compare([10.5, 11.5, 13.5], [10.0, 11.0, 12.0])
     assert c.df == pytest.approx(3.448276, rel=1e-6) and c.p == pytest.approx(0.479987, rel=1e-4)
     assert (c.low, c.high) == (pytest.approx(-2.287551, abs=1e-5), pytest.approx(3.954217, abs=1e-5))
-    assert not c.resolved
+    assert not c.resolved and c.needed == 39
     one = compare([33.0], [30.0, 32.0, 34.0])  # n = 1: a difference of means, no spread, no test
     assert one.diff == pytest.approx(1.0) and not one.spread and one.p is None and one.low is None
     assert summarize([33.0]).std is None and compare([], [1.0, 2.0]) is None
@@ -109,7 +111,7 @@ def test_an_adhoc_sweep_gets_rows_by_its_swept_overrides_and_welch_columns(adhoc
     assert rows["adapter=hgfa"] == ("| adapter=hgfa | ok | 3 | 0,1,2 | 32.00 ± 2.00 | 11.00 ± 1.00 | reference |  | "
                                     "reference |  |")
     assert rows["adapter=meanpool"] == ("| adapter=meanpool | ok | 3 | 0,1,2 | 39.00 ± 1.00 | 11.83 ± 1.53 | "
-                                        "+7.00 [+2.84, +11.16] | 0.013 * | +0.83 [-2.29, +3.95] | 0.480 |")
+                                        "+7.00 [+2.84, +11.16] | 0.013 * | +0.83 [-2.29, +3.95] | 0.480 (n=39) |")
     assert rows["adapter=dpt"] == ("| adapter=dpt | partial | 1 | 0 | 33.00 (no spread) | 12.00 (no spread) | "
                                    "+1.00 (no spread) | – | +1.00 (no spread) | – |")
     assert "± 0.00" not in md and "paper IoU" not in md and "reference row **adapter=hgfa**" in md
@@ -125,6 +127,7 @@ def test_an_adhoc_sweep_gets_rows_by_its_swept_overrides_and_welch_columns(adhoc
     assert float(mp["sc_iou_std"]) == pytest.approx(1.0) and float(mp["d_sc_iou"]) == pytest.approx(7.0)
     assert float(mp["d_sc_iou_ci_low"]) == pytest.approx(2.8446, abs=1e-4)
     assert float(mp["p_ssc_miou"]) == pytest.approx(0.479987, rel=1e-4)
+    assert (mp["n80_sc_iou"], mp["n80_ssc_miou"]) == ("3", "39") and table["adapter=dpt"]["n80_sc_iou"] == ""
     assert table["adapter=dpt"]["p_sc_iou"] == "" and table["adapter=dpt"]["sc_iou_std"] == ""
     assert paths["png"].read_bytes()[:4] == b"\x89PNG"
 

@@ -11,7 +11,7 @@ from vg3s.fileio import atomic_write_bytes
 
 from .paper import PaperTable
 from .rows import TableRow
-from .stats import ALPHA, Comparison, summarize
+from .stats import ALPHA, POWER, Comparison, summarize
 
 __all__ = ["render_markdown", "render_csv", "markdown_table", "chart", "DEMO_NOTE"]
 
@@ -37,7 +37,11 @@ def _fmt_diff(c: Comparison | None, row: TableRow) -> tuple[str, str]:
     if not c.spread:
         return f"{c.diff:+.2f} (no spread)", "–"
     p = f"{c.p:.3f}" if c.p >= 0.001 else f"{c.p:.1e}"
-    return f"{c.diff:+.2f} [{c.low:+.2f}, {c.high:+.2f}]", p + (" *" if c.resolved else "")
+    if c.resolved:
+        p += " *"
+    else:
+        p += f" (n={c.needed})" if c.needed is not None else " (n>1000)"
+    return f"{c.diff:+.2f} [{c.low:+.2f}, {c.high:+.2f}]", p
 
 
 def _mean(values: list[float]) -> str:
@@ -82,7 +86,9 @@ def render_markdown(rows: list[TableRow], table: PaperTable, labels: LabelSpec, 
     lines += ["> n: finished seeds per row; mean ± sample std over them (n = 1: no spread)." + (
         f" Δ: the row minus the reference row **{ref.label}**, with its 95 % confidence interval "
         "(Welch–Satterthwaite df) and the p-value of Welch's t-test (scipy.stats.ttest_ind, equal_var=False); "
-        f"`*`: resolved, p < {ALPHA:g}. A row or reference of one seed has no spread: no interval, no test."
+        f"`*`: resolved, p < {ALPHA:g}; `(n=K)` beside an unresolved p: the seeds per row at which a true difference "
+        f"of this size, at this spread, would be resolved with {POWER:.0%} power. A row or reference of one seed "
+        "has no spread: no interval, no test."
         if compared else ""), ""]
     ray = any(r.rayiou for r in rows)
     paper = _has_paper(table)
@@ -119,12 +125,14 @@ def render_csv(groups: list[tuple[str, LabelSpec, list[TableRow]]], table: Paper
     """One CSV over every dataset's rows (a ``dataset`` column; per-class columns of every dataset's classes).
 
     Means and standard deviations in %, differences to the reference row with their 95 % interval and Welch's
-    p (empty where there is no spread); ``reference`` is 1 on the reference row."""
+    p (empty where there is no spread); ``reference`` is 1 on the reference row; ``n80_*`` the seeds per row for
+    80 % power at the observed difference and spread (:func:`vg3s.report.stats.seeds_needed`)."""
     buf = io.StringIO()
     w = csv.writer(buf)
     head = ["dataset", "key", "method", "status", "n", "seeds", "sc_iou_mean", "sc_iou_std", "ssc_miou_mean",
             "ssc_miou_std", "rayiou_mean", "reference", "d_sc_iou", "d_sc_iou_ci_low", "d_sc_iou_ci_high", "p_sc_iou",
-            "d_ssc_miou", "d_ssc_miou_ci_low", "d_ssc_miou_ci_high", "p_ssc_miou", "paper_sc_iou", "paper_ssc_miou"]
+            "d_ssc_miou", "d_ssc_miou_ci_low", "d_ssc_miou_ci_high", "p_ssc_miou", "paper_sc_iou", "paper_ssc_miou",
+            "n80_sc_iou", "n80_ssc_miou"]
     classes = list(dict.fromkeys(c for _, labels, _ in groups for c in labels.scored_names)) if table.per_class else []
     w.writerow(head + [f"iou_{c}" for c in classes])
     for dataset, labels, rows in groups:
@@ -136,6 +144,7 @@ def render_csv(groups: list[tuple[str, LabelSpec, list[TableRow]]], table: Paper
             for c in (r.cmp_iou, r.cmp_miou):
                 out += ["", "", "", ""] if c is None else [_num(c.diff), _num(c.low), _num(c.high), _num(c.p, 6)]
             out += [r.paper_iou or "", r.paper_miou or ""]
+            out += ["" if c is None or c.needed is None else c.needed for c in (r.cmp_iou, r.cmp_miou)]
             out += [_mean([pc[names.index(c)] for pc in r.per_class]) if c in names else "" for c in classes]
             w.writerow(out)
     return buf.getvalue()

@@ -43,7 +43,9 @@ class Summary:
 @dataclass(frozen=True)
 class Comparison:
     """A row against the reference row: ``diff`` = row mean - reference mean; with a spread on both sides the
-    95 % interval ``(low, high)``, Welch's ``df``, ``t`` and two-sided ``p``; ``resolved`` when ``p < ALPHA``."""
+    95 % interval ``(low, high)``, Welch's ``df``, ``t`` and two-sided ``p``; ``resolved`` when ``p < ALPHA``;
+    ``needed``: the seeds per row that a true difference of this size at this spread needs for POWER
+    (:func:`seeds_needed`; ``None`` beyond its limit)."""
 
     diff: float
     low: float | None = None
@@ -51,6 +53,7 @@ class Comparison:
     df: float | None = None
     t: float | None = None
     p: float | None = None
+    needed: int | None = None
 
     @property
     def spread(self) -> bool:
@@ -89,7 +92,8 @@ def compare(values: list[float], reference: list[float]) -> Comparison | None:
     df = (va + vb) ** 2 / (va**2 / (a.n - 1) + vb**2 / (b.n - 1))
     half = float(stats.t.ppf(1 - ALPHA / 2, df)) * se
     test = stats.ttest_ind(values, reference, equal_var=False)
-    return Comparison(diff, diff - half, diff + half, df, float(test.statistic), float(test.pvalue))
+    return Comparison(diff, diff - half, diff + half, df, float(test.statistic), float(test.pvalue),
+                      seeds_needed(diff, a.std, b.std))  # type: ignore[arg-type]
 
 
 def seeds_needed(diff: float, std_a: float, std_b: float, power: float = POWER, limit: int = 1000) -> int | None:
