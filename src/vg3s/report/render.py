@@ -87,8 +87,8 @@ def render_markdown(rows: list[TableRow], table: PaperTable, labels: LabelSpec, 
         f" Δ: the row minus the reference row **{ref.label}**, with its 95 % confidence interval "
         "(Welch–Satterthwaite df) and the p-value of Welch's t-test (scipy.stats.ttest_ind, equal_var=False); "
         f"`*`: resolved, p < {ALPHA:g}; `(n=K)` beside an unresolved p: the seeds per row at which a true difference "
-        f"of this size, at this spread, would be resolved with {POWER:.0%} power. A row or reference of one seed "
-        "has no spread: no interval, no test."
+        f"of this size, at this spread, would be resolved with {POWER * 100:.0f} % power. A row or reference of one "
+        "seed has no spread: no interval, no test."
         if compared else ""), ""]
     ray = any(r.rayiou for r in rows)
     paper = _has_paper(table)

@@ -1,0 +1,7 @@
+- adapter.groups=1
+- +experiment=table5
+- seed=1
+- +launcher=joblib
+- vfm_cache.enabled=True
+- vfm_cache.dir=outputs/token-cache
+- vfm_cache.max_gb=16

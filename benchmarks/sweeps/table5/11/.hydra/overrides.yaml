@@ -1,0 +1,7 @@
+- adapter.groups=6
+- +experiment=table5
+- seed=2
+- +launcher=joblib
+- vfm_cache.enabled=True
+- vfm_cache.dir=outputs/token-cache
+- vfm_cache.max_gb=16

@@ -1,0 +1,7 @@
+- adapter.groups=3
+- +experiment=table5
+- seed=0
+- +launcher=joblib
+- vfm_cache.enabled=True
+- vfm_cache.dir=outputs/token-cache
+- vfm_cache.max_gb=16
