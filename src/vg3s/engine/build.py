@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from typing import Any
 
@@ -20,6 +21,8 @@ from vg3s.vfm.token_cache import CachedVFM, TokenCache
 
 __all__ = ["build_vfm", "build_adapter", "build_grid", "resolve_image_size", "build_head", "build_model",
            "build_datasets", "config_diff", "resolved_yaml", "MODEL_KEYS"]
+
+log = logging.getLogger("vg3s")
 
 #: config nodes that determine the checkpoint's tensors (compared when a checkpoint does not fit)
 MODEL_KEYS = ("vfm", "adapter", "decoder", "model", "data.grid", "data.image_size")
@@ -99,7 +102,11 @@ def build_model(cfg: DictConfig) -> tuple[OccupancyModel, tuple[int, int]]:
         ``(model, image_size)``.
     """
     vfm = build_vfm(cfg.vfm)
-    if cfg.vfm_cache.enabled:
+    if cfg.vfm_cache.enabled and not vfm.frozen:
+        # a sweep sets the cache for every row, Table 2's trainable ResNet baseline included: that row runs uncached
+        log.warning("vfm_cache.enabled=true: the VFM %s is trainable (vfm.frozen=false), so its tokens change at "
+                    "every step and are not cached", type(vfm).__name__)
+    elif cfg.vfm_cache.enabled:
         vfm = CachedVFM(vfm, TokenCache(cfg.vfm_cache.dir, int(float(cfg.vfm_cache.max_gb) * 2**30)))
     image_size = resolve_image_size(cfg, vfm)
     adapter = build_adapter(cfg.adapter, vfm.spec(image_size), int(cfg.model.dim))

@@ -173,7 +173,8 @@ class PredictConfig(Node):
 @dataclass
 class CacheConfig(Node):
     """``vfm_cache``: opt-in on-disk cache of frozen-VFM tokens shared by the jobs of a sweep
-    (:mod:`vg3s.vfm.token_cache`; keyed by the VFM's weights and the exact input images).
+    (:mod:`vg3s.vfm.token_cache`; keyed by the VFM's weights and the exact input images). A trainable VFM (the
+    ResNet baseline) is not cached, with a warning: its tokens change at every step.
 
     Attributes:
         enabled: use the cache.
