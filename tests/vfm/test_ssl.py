@@ -16,18 +16,17 @@ from vg3s.data.render import render_view
 from vg3s.data.world import generate_scene
 from vg3s.vfm.pretrain import cli, loop
 from vg3s.vfm.pretrain.data import PoolSpec, render_sample, temporal_targets
+from vg3s.vfm.pretrain.recipe import DINOV2_RECIPE, DINOV3_RECIPE
 from vg3s.vfm.pretrain.ssl import (
-    DINOV2_RECIPE,
-    DINOV3_RECIPE,
     DINOv2Objective,
     DINOv3Objective,
-    block_masks,
     dino_loss,
     gram_loss,
     koleo,
     sinkhorn_knopp,
     vit_tokens,
 )
+from vg3s.vfm.pretrain.views import block_masks
 
 # one scene, two key frames, images a multiple of both patch sizes' crops (32 x 64 for patch 16, 28 x 56 for 14);
 # one thread: two OpenMP threads on a shared 2-core machine are several times slower
