@@ -13,6 +13,11 @@ __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "fsync_dir"
 #: suffix of the temporary files made by :func:`atomic_path` (``.<name>.<random>.tmp`` beside the target)
 TEMP_SUFFIX = ".tmp"
 
+# the process's umask, read once (setting it to read it is not thread-safe): mkstemp makes 0600 files, and a
+# finished file should get the mode a plain open() would give it
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
 
 def fsync_dir(path: str | Path) -> None:
     """Flush a directory's entries (a rename or a new link in it) to disk; a no-op where unsupported."""
@@ -40,6 +45,7 @@ def atomic_path(path: str | Path, *, durable: bool = False) -> Iterator[Path]:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMP_SUFFIX)
     os.close(fd)
+    os.chmod(tmp, 0o666 & ~_UMASK)
     try:
         yield Path(tmp)
         if durable:

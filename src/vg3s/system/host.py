@@ -31,6 +31,8 @@ class HostInfo:
         logical_cpus: ``os.cpu_count()``.
         usable_cpus: CPUs this process may use (affinity, capped by a cgroup quota).
         memory_gib: total memory, ``nan`` when unknown.
+        cpu_id: the x86 family / model numbers (``"family 26, model 2"``): two hosts that both call themselves
+            "AMD EPYC" may be a Zen 3 and a Zen 5; empty where ``/proc/cpuinfo`` has none.
     """
 
     cpu_model: str
@@ -39,6 +41,7 @@ class HostInfo:
     logical_cpus: int
     usable_cpus: int
     memory_gib: float
+    cpu_id: str = ""
 
     @property
     def native_bf16_isa(self) -> bool:
@@ -121,9 +124,11 @@ def host_info() -> HostInfo:
     info = _cpuinfo()
     model = info.get("model name") or info.get("Model") or info.get("Hardware") or platform.processor() or "unknown CPU"
     words = set((info.get("flags") or info.get("Features") or "").split())
+    family, number = info.get("cpu family"), info.get("model")
+    cpu_id = f"family {family}, model {number}" if family and number else ""
     return HostInfo(cpu_model=" ".join(model.split()), machine=platform.machine(),
                     features=tuple(f for f in FEATURES if f in words), logical_cpus=os.cpu_count() or 1,
-                    usable_cpus=usable_cpus(), memory_gib=_memory_gib())
+                    usable_cpus=usable_cpus(), memory_gib=_memory_gib(), cpu_id=cpu_id)
 
 
 def host_line() -> str:
@@ -135,7 +140,8 @@ def host_line() -> str:
         torch_version = version("torch")
     except Exception:  # noqa: BLE001 - torch missing or unregistered: the line still names the CPU
         torch_version = "not installed"
-    return (f"host: {h.cpu_model} ({h.machine}; {h.isa_summary}), {h.usable_cpus} of {h.logical_cpus} CPUs usable, "
+    cpu = f"{h.cpu_model} {h.cpu_id}" if h.cpu_id else h.cpu_model
+    return (f"host: {cpu} ({h.machine}; {h.isa_summary}), {h.usable_cpus} of {h.logical_cpus} CPUs usable, "
             f"{h.memory_gib:.0f} GiB, torch {torch_version}")
 
 
