@@ -163,7 +163,9 @@ def _reduce_worker(rank: int, world: int, init_file: str, queue) -> None:
         m = OccupancyMetrics(SURROUNDOCC_LABELS)
         m.update(PRED if rank == 0 else GT, GT)
         m.all_reduce()
-        queue.put((rank, m.state()))
+        # by value: a tensor would travel as a shared-memory handle, which fails when this process exits before
+        # the parent has opened it
+        queue.put((rank, m.state().numpy().copy()))
     finally:
         dist.destroy_process_group()
 
@@ -181,5 +183,5 @@ def test_all_reduce_sums_over_processes(tmp_path):
     expected = OccupancyMetrics(SURROUNDOCC_LABELS)
     expected.update(PRED, GT)
     expected.update(GT, GT)
-    assert torch.equal(states[0], expected.state()) and torch.equal(states[1], expected.state())
+    assert all(torch.equal(torch.from_numpy(states[r]), expected.state()) for r in (0, 1))
     OccupancyMetrics(SURROUNDOCC_LABELS).all_reduce()  # no process group: a no-op
