@@ -1,0 +1,7 @@
+- pipeline=dvgt_hgfa
+- +experiment=table2_controls
+- seed=1
+- +launcher=joblib
+- vfm_cache.enabled=True
+- vfm_cache.dir=outputs/token-cache
+- vfm_cache.max_gb=16

@@ -1,0 +1,4 @@
+- pipeline=gaussianformer2
+- +experiment=table2_controls
+- seed=0
+- +launcher=joblib

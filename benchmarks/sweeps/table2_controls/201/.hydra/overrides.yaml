@@ -1,0 +1,4 @@
+- pipeline=gaussianformer2
+- +experiment=table2_controls
+- seed=1
+- +launcher=joblib

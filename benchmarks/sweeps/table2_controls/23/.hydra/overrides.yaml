@@ -1,0 +1,7 @@
+- pipeline=dinov2_random_hgfa
+- +experiment=table2_controls
+- seed=2
+- +launcher=joblib
+- vfm_cache.enabled=True
+- vfm_cache.dir=outputs/token-cache
+- vfm_cache.max_gb=16
