@@ -88,6 +88,20 @@ def test_cli(sweep):
     assert "Table 4" in out.stdout and (sweep / "table.md").is_file()
 
 
+def test_cli_out_writes_elsewhere_against_another_reference(sweep, tmp_path, capsys):
+    from vg3s.report.cli import main
+
+    _job(sweep, 4, "hgfa_no_lsfp", _ok(0.20, 0.05, "hgfa_no_lsfp"))
+    _job(sweep, 5, "hgfa_no_lsfp", _ok(0.24, 0.07, "hgfa_no_lsfp"))
+    out = tmp_path / "against-lsfp"
+    assert main([str(sweep), "--reference", "hgfa_no_lsfp", "--out", str(out)]) == 0
+    assert not (sweep / "table.md").exists()  # the sweep's own report is left as it was
+    md = (out / "table.md").read_text()
+    assert "reference row **w/o LSFP**" in md and (out / "table.csv").is_file() and (out / "table.png").is_file()
+    assert "| w/o LSFP | ok | 2 | – | 22.00 ± 2.83 | 6.00 ± 1.41 | reference |" in md
+    assert str(out / "table.md") in capsys.readouterr().out
+
+
 def test_cli_on_an_empty_directory(tmp_path):
     out = subprocess.run([sys.executable, "-m", "vg3s", "report", str(tmp_path)], capture_output=True, text=True,
                          check=False, timeout=120)

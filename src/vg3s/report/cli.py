@@ -1,4 +1,4 @@
-"""``python -m vg3s report SWEEP_DIR [--table NAME] [--preset demo|paper] [--reference ROW]``.
+"""``python -m vg3s report SWEEP_DIR [--table NAME] [--preset demo|paper] [--reference ROW] [--out DIR]``.
 
 Any multirun directory: a preset's sweep is laid out as its paper table, any other sweep by the overrides that
 differ between its jobs. A directory it cannot report (missing, not a sweep, jobs of several tables) is one line
@@ -29,10 +29,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reference", metavar="ROW",
                         help="the row the others are compared with: a row key (hgfa, K=4, adapter=hgfa) or a swept "
                              "value (hgfa); default: report.reference, else the table's, else the first row")
+    parser.add_argument("--out", metavar="DIR",
+                        help="write the report there instead of into SWEEP_DIR (e.g. the same sweep against another "
+                             "--reference, next to the committed report)")
     parser.add_argument("--traceback", action="store_true", help="show the traceback of an unexpected error")
     args = parser.parse_args(argv)
     try:
-        paths = write_report(args.sweep_dir, collect(args.sweep_dir), args.table, args.preset, args.reference)
+        paths = write_report(args.sweep_dir, collect(args.sweep_dir), args.table, args.preset, args.reference,
+                             args.out)
     except VG3SError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

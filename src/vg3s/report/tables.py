@@ -86,9 +86,10 @@ def _job_list(jobs: list[JobResult]) -> str:
 
 
 def write_report(sweep_dir: str | Path, results: list[JobResult], table_name: str | None = None,
-                 preset: str | None = None, reference: str | None = None) -> dict[str, Path]:
+                 preset: str | None = None, reference: str | None = None,
+                 out_dir: str | Path | None = None) -> dict[str, Path]:
     """Write ``table.md``, ``table.csv`` and ``table.png`` (plus ``table_<dataset>.png`` per further dataset) into
-    ``sweep_dir``; returns their paths (``md``, ``csv``, ``png``, ``png:<dataset>``).
+    ``out_dir`` (default: ``sweep_dir``); returns their paths (``md``, ``csv``, ``png``, ``png:<dataset>``).
 
     ``table_name``: the paper table (default: the jobs' ``report.table``; none: an ad-hoc sweep, rows by its swept
     overrides); ``reference``: the reference row (default: the jobs' ``report.reference``, else the table's, else
@@ -158,11 +159,13 @@ def write_report(sweep_dir: str | Path, results: list[JobResult], table_name: st
         mds.append(render_markdown(rows, table, labels, preset, d if several else None,
                                    problems=table_problems + problems, notes=notes_d))
     md = "\n".join(mds)
-    paths = {"md": sweep_dir / "table.md", "csv": sweep_dir / "table.csv", "png": sweep_dir / "table.png"}
+    out = Path(out_dir) if out_dir is not None else sweep_dir
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"md": out / "table.md", "csv": out / "table.csv", "png": out / "table.png"}
     atomic_write_bytes(paths["md"], md.encode())
     atomic_write_bytes(paths["csv"], render_csv(groups, table).encode())
     for i, (d, _, rows) in enumerate(groups):
-        path = paths["png"] if i == 0 else sweep_dir / f"table_{d}.png"
+        path = paths["png"] if i == 0 else out / f"table_{d}.png"
         paths[f"png:{d}"] = path
         chart(rows, table, path)
     return paths
