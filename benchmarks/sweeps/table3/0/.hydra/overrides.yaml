@@ -1,0 +1,7 @@
+- adapter=dpt
+- +experiment=table3
+- seed=0
+- +launcher=joblib
+- vfm_cache.enabled=True
+- vfm_cache.dir=outputs/token-cache
+- vfm_cache.max_gb=16

@@ -1,0 +1,7 @@
+- adapter=hgfa
+- +experiment=table3
+- seed=1
+- +launcher=joblib
+- vfm_cache.enabled=True
+- vfm_cache.dir=outputs/token-cache
+- vfm_cache.max_gb=16

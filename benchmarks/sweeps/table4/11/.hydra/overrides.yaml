@@ -1,0 +1,7 @@
+- adapter=hgfa_no_lsfp
+- +experiment=table4
+- seed=2
+- +launcher=joblib
+- vfm_cache.enabled=True
+- vfm_cache.dir=outputs/token-cache
+- vfm_cache.max_gb=16
