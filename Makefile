@@ -28,7 +28,7 @@ lint: setup
 	$(PY) -m ruff check src tests plugins benchmarks
 
 test: lint
-	$(PY) -m pytest -q tests plugins/vg3s-example/tests
+	$(PY) -m pytest -q -n auto --dist loadfile tests plugins/vg3s-example/tests
 
 bench: setup
 	for b in $(filter-out benchmarks/bench_gpu.py benchmarks/bench_step_ab.py,$(wildcard benchmarks/bench_*.py)); do $(PY) $$b || exit 1; done

@@ -96,11 +96,12 @@ def test_sigterm_saves_a_checkpoint_and_stops(tiny_cfg, tmp_path, monkeypatch):
         return out
 
     monkeypatch.setattr(Trainer, "train_step", train_step)
+    before = signal.getsignal(signal.SIGTERM)  # SIG_DFL, or a test runner's own (pytest-xdist's workers)
     run_task(tiny_cfg("train.max_steps=6", "eval.baselines=false", "train.eval_every=100"))
     m = _metrics(tmp_path / "run")
     assert m["status"] == "interrupted" and m["steps"] == 2
     assert load_checkpoint(tmp_path / "run")["progress"]["step"] == 2
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handlers restored
+    assert signal.getsignal(signal.SIGTERM) is before  # handlers restored
 
 
 def _nan_at_step(monkeypatch, bad_step: int) -> list[bool]:
