@@ -13,8 +13,7 @@ def test_doctor_reports_host_precision_threads_and_a_demo_estimate(capsys):
     assert main([]) == 0
     out = capsys.readouterr().out
     h = host_info()
-    cpu = f"{h.cpu_model} {h.cpu_id}" if h.cpu_id else h.cpu_model  # "AMD EPYC family 25, model 1"
-    assert out.startswith(f"host: {cpu} ({h.machine}; {h.isa_summary})")
+    assert out.startswith(f"host: {h.cpu_name} ({h.machine}; {h.isa_summary})")
     assert f"compute_dtype=auto  {resolve_compute_dtype('auto', 'cpu')} on cpu" in out
     assert re.search(r"compiled CPU kernels\s+(built: \S+\.so|unavailable: .+)", out)
     assert re.search(r"torch threads\s+\d+", out) and "OMP_WAIT_POLICY" in out

@@ -44,6 +44,11 @@ class HostInfo:
     cpu_id: str = ""
 
     @property
+    def cpu_name(self) -> str:
+        """The model with its family / model numbers where known: ``"AMD EPYC family 25, model 1"``."""
+        return f"{self.cpu_model} {self.cpu_id}" if self.cpu_id else self.cpu_model
+
+    @property
     def native_bf16_isa(self) -> bool:
         """The CPU has bf16 matrix instructions (AVX512-BF16, AMX-BF16, or Arm's BF16 extension)."""
         return any(f in self.features for f in ("avx512_bf16", "amx_bf16", "bf16"))
@@ -140,8 +145,7 @@ def host_line() -> str:
         torch_version = version("torch")
     except Exception:  # noqa: BLE001 - torch missing or unregistered: the line still names the CPU
         torch_version = "not installed"
-    cpu = f"{h.cpu_model} {h.cpu_id}" if h.cpu_id else h.cpu_model
-    return (f"host: {cpu} ({h.machine}; {h.isa_summary}), {h.usable_cpus} of {h.logical_cpus} CPUs usable, "
+    return (f"host: {h.cpu_name} ({h.machine}; {h.isa_summary}), {h.usable_cpus} of {h.logical_cpus} CPUs usable, "
             f"{h.memory_gib:.0f} GiB, torch {torch_version}")
 
 
