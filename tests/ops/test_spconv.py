@@ -154,3 +154,30 @@ def test_the_triton_launcher_takes_an_empty_rulebook_and_refuses_bad_input(devic
         spconv.forward(x.double(), kernels, torch.zeros(6, device=device), start, empty, empty)
     with pytest.raises(ContractError, match=r"kernels \[K, C_in, C_out\]"):
         spconv.forward(x, kernels[:, :3], torch.zeros(6, device=device), start, empty, empty)
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_the_dense_table_and_the_binary_search_build_the_same_rulebook(batch: int) -> None:
+    g = torch.Generator().manual_seed(batch)
+    shape = (9, 7, 4)
+    vox = voxelize(torch.rand(batch, 80, 3, generator=g) * torch.tensor(shape, dtype=torch.float32), (0.0, 0.0, 0.0),
+                   1.0, shape)
+    dense, searched = build_rulebook(vox, 5), build_rulebook(vox, 5, dense_max=0)
+    for name in ("start", "out_rows", "in_rows"):
+        assert torch.equal(getattr(dense, name), getattr(searched, name)), name
+
+
+@pytest.mark.parametrize("pairs", [1, 5, 6, 7, 13])
+def test_the_native_forward_takes_any_number_of_pairs_per_offset(pairs: int) -> None:
+    # the kernel works in tiles of several pairs of one offset: a remainder of every size must come out right
+    n, c = 16, 64
+    g = torch.Generator().manual_seed(pairs)
+    out_rows = torch.randperm(n, generator=g)[:pairs].sort().values
+    in_rows = torch.randint(0, n, (pairs,), generator=g)
+    start = torch.tensor([0, pairs, pairs])  # K = 2 offsets, the second one empty
+    weight = torch.randn(c, c, 2, generator=g)
+    bias = torch.randn(c, generator=g)
+    x = torch.randn(n, c, generator=g)
+    want = bias.expand(n, c).clone().index_add_(0, out_rows, x[in_rows] @ weight[:, :, 0].T)
+    got = _submconv_op(x, weight, bias, start, out_rows, in_rows, "cpp")
+    torch.testing.assert_close(got, want)

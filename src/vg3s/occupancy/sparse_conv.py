@@ -10,10 +10,11 @@ the Gaussians in a voxel are **averaged** into one active site, the convolution 
 and the result is scattered back, so the output does not depend on the order of the Gaussians and equals
 a dense ``Conv3d`` on the mean-voxelized grid read at the active sites.
 
-Active sites are keyed ``((b X + x) Y + y) Z + z``, sorted, and the ``k^3`` neighbour lookups done with
-``searchsorted`` (a "rulebook" built once per call, on the sites' device, and shared by the stacked
-layers); each layer is :func:`vg3s.ops.spconv.submconv` over it (the native kernel of the device, or
-one gather, ``k^3`` matmuls on the matched pairs and one ``index_add_``).
+Active sites are keyed ``((b X + x) Y + y) Z + z``, sorted, and the ``k^3`` neighbour lookups done in a
+dense key -> site table (by ``searchsorted`` when the grid is too large for one): a "rulebook" built once per
+call, on the sites' device, and shared by the stacked layers. Each layer is :func:`vg3s.ops.spconv.submconv`
+over it (the native kernel of the device, or one gather, ``k^3`` matmuls on the matched pairs and one
+``index_add_``).
 The weight uses ``nn.Conv3d``'s layout ``[C_out, C_in, k, k, k]`` (``spconv`` 2.x stores
 ``[C_out, k, k, k, C_in]``, a permute away), so an ``spconv.SubMConv3d`` fed the same unique sites gives
 the same result.
@@ -41,12 +42,14 @@ class Voxelization:
         coords: ``[N, 4]`` ``(b, x, y, z)`` of each site.
         inverse: ``[B * J]`` site of each point.
         shape: ``(X, Y, Z)`` grid size.
+        batch_size: ``B`` (keys are below ``B X Y Z``).
     """
 
     keys: Tensor
     coords: Tensor
     inverse: Tensor
     shape: tuple[int, int, int]
+    batch_size: int = 1
 
     @property
     def num_sites(self) -> int:
@@ -73,7 +76,7 @@ def voxelize(points: Tensor, lower: tuple[float, float, float], voxel_size: floa
     keys = ((batch * shape[0] + x) * shape[1] + y) * shape[2] + z
     uniq, inverse = torch.unique(keys.reshape(-1), sorted=True, return_inverse=True)
     coords = torch.stack(_unkey(uniq, shape), dim=1)
-    return Voxelization(uniq, coords, inverse, shape)
+    return Voxelization(uniq, coords, inverse, shape, b)
 
 
 def _unkey(keys: Tensor, shape: tuple[int, int, int]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -100,10 +103,16 @@ class Rulebook:
     start: Tensor
 
 
-def build_rulebook(vox: Voxelization, kernel_size: int) -> Rulebook:
+#: largest ``B X Y Z`` looked up in a dense table (int64: 128 MiB); larger grids binary-search the sorted keys
+DENSE_LOOKUP_MAX = 1 << 24
+
+
+def build_rulebook(vox: Voxelization, kernel_size: int, dense_max: int = DENSE_LOOKUP_MAX) -> Rulebook:
     """Find, for every kernel offset, the active sites whose neighbour at that offset is also active.
 
-    No host synchronisation beyond ``nonzero``'s (the pair count is data-dependent)."""
+    Both lookups give the same rulebook; the table is one scatter and one gather, where ``searchsorted`` took
+    ~1.4 ms a call at the demo's 125 x 1,500 queries. No host synchronisation beyond ``nonzero``'s (the pair
+    count is data-dependent)."""
     r = kernel_size // 2
     rng = torch.arange(-r, r + 1, device=vox.keys.device)
     offsets = torch.stack(torch.meshgrid(rng, rng, rng, indexing="ij"), dim=-1).reshape(-1, 3)  # [k^3, 3]
@@ -112,8 +121,15 @@ def build_rulebook(vox: Voxelization, kernel_size: int) -> Rulebook:
     inside = ((nbr >= 0) & (nbr < dims)).all(-1)
     x_, y_, z_ = vox.shape
     nkeys = ((vox.coords[None, :, 0] * x_ + nbr[..., 0]) * y_ + nbr[..., 1]) * z_ + nbr[..., 2]
-    pos = torch.searchsorted(vox.keys, nkeys.clamp(min=0)).clamp(max=max(vox.num_sites - 1, 0))
-    found = inside & (vox.keys[pos] == nkeys)  # [k^3, N]
+    cells = vox.batch_size * x_ * y_ * z_
+    if cells <= dense_max:
+        table = torch.full((cells,), -1, dtype=torch.long, device=vox.keys.device)
+        table[vox.keys] = torch.arange(vox.num_sites, device=vox.keys.device)
+        pos = table[torch.where(inside, nkeys, 0)]
+        found = inside & (pos >= 0)  # [k^3, N]
+    else:
+        pos = torch.searchsorted(vox.keys, nkeys.clamp(min=0)).clamp(max=max(vox.num_sites - 1, 0))
+        found = inside & (vox.keys[pos] == nkeys)
     off_idx, out_rows = found.nonzero(as_tuple=True)  # sorted by offset
     start = torch.searchsorted(off_idx, torch.arange(offsets.shape[0] + 1, device=off_idx.device))
     return Rulebook(out_rows, pos[off_idx, out_rows], start)

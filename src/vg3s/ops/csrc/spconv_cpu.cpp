@@ -62,40 +62,73 @@ inline void row_times_matrix(const T* __restrict x, const T* __restrict w, int c
 template <typename T>
 constexpr int kPanel = vg3s::kTileVectors * vg3s::kVectorBytes / static_cast<int>(sizeof(T));
 
-// Four pairs of one offset at once: out_j[0 .. CO) += x_j @ W for j = 0..3. Their output rows are distinct
-// (an output site has one neighbour per offset), and the columns go in panels of kTileVectors vector
-// registers per pair, so each W load feeds four FMAs: the single-row loop is bound by streaming W from L2.
-template <typename T, int CO>
-inline void four_rows_times_matrix(const T* const* x, const T* __restrict w, int cin, T* const* out) {
-  constexpr int PW = kPanel<T>;
+// Rows of one `apply` register tile: R x kTileVectors accumulators, kTileVectors weight vectors and one
+// broadcast fill the register file (AVX2: 6 x 2 + 2 + 1 of 16; AVX-512: 6 x 4 + 4 + 1 of 32).
+constexpr int kApplyRows = (vg3s::kVectorRegisters - vg3s::kTileVectors - 1) / vg3s::kTileVectors;
+
+// Keeps v in a register: without it GCC folds each weight load into the FMAs as a memory operand, so a
+// tile loads every weight vector R times and the loop is bound by the load ports, not the FMAs.
+template <typename V>
+inline void in_register(V& v) {
+#if defined(__x86_64__) && defined(__AVX__)
+  asm("" : "+v"(v));
+#else
+  (void)v;
+#endif
+}
+
+// R pairs of one offset at once: out_r[0 .. CO) += x_r @ W for r < R, with xt = the R rows of x transposed,
+// [cin][R] (so one pointer walks all of them). Their output rows are distinct (an output site has one
+// neighbour per offset). The columns go in panels of kTileVectors vectors whose R x kTileVectors
+// accumulators stay in registers over all of C_in, so each W vector loaded feeds R FMAs: the GEMM
+// micro-kernel's shape. Written with GCC vector types; the earlier four-row version with arrays and
+// `omp simd` ran at ~20 GFLOP/s on one Zen 3 core, against ~70 for a dense GEMM there.
+template <typename T, int CO, int R>
+inline void rows_times_matrix(const T* __restrict xt, const T* __restrict w, int cin, T* const* out) {
+  typedef T V __attribute__((vector_size(vg3s::kVectorBytes), aligned(alignof(T))));
+  constexpr int L = vg3s::kVectorBytes / static_cast<int>(sizeof(T));
+  constexpr int NV = vg3s::kTileVectors;
+  constexpr int PW = NV * L;
   static_assert(CO % PW == 0, "CO must be a multiple of the panel width");
-  const T *__restrict x0 = x[0], *__restrict x1 = x[1], *__restrict x2 = x[2], *__restrict x3 = x[3];
   for (int c0 = 0; c0 < CO; c0 += PW) {
-    T a0[PW], a1[PW], a2[PW], a3[PW];
-    for (int c = 0; c < PW; ++c) {
-      a0[c] = out[0][c0 + c];
-      a1[c] = out[1][c0 + c];
-      a2[c] = out[2][c0 + c];
-      a3[c] = out[3][c0 + c];
-    }
-    for (int a = 0; a < cin; ++a) {
-      const T s0 = x0[a], s1 = x1[a], s2 = x2[a], s3 = x3[a];
-      const T* __restrict wr = w + static_cast<int64_t>(a) * CO + c0;
-#pragma omp simd
-      for (int c = 0; c < PW; ++c) {
-        const T v = wr[c];
-        a0[c] += s0 * v;
-        a1[c] += s1 * v;
-        a2[c] += s2 * v;
-        a3[c] += s3 * v;
+    V acc[R][NV];
+    for (int r = 0; r < R; ++r)
+      for (int v = 0; v < NV; ++v) acc[r][v] = *reinterpret_cast<const V*>(out[r] + c0 + v * L);
+    const T* xa = xt;
+    for (int a = 0; a < cin; ++a, xa += R) {
+      const T* wr = w + static_cast<int64_t>(a) * CO + c0;
+      V wv[NV];
+      for (int v = 0; v < NV; ++v) {
+        wv[v] = *reinterpret_cast<const V*>(wr + v * L);
+        in_register(wv[v]);
+      }
+      for (int r = 0; r < R; ++r) {
+        const T s = xa[r];
+        for (int v = 0; v < NV; ++v) acc[r][v] += s * wv[v];
       }
     }
-    for (int c = 0; c < PW; ++c) {
-      out[0][c0 + c] = a0[c];
-      out[1][c0 + c] = a1[c];
-      out[2][c0 + c] = a2[c];
-      out[3][c0 + c] = a3[c];
-    }
+    for (int r = 0; r < R; ++r)
+      for (int v = 0; v < NV; ++v) *reinterpret_cast<V*>(out[r] + c0 + v * L) = acc[r][v];
+  }
+}
+
+// The pairs [p, e) of one offset (fewer than kApplyRows) in one tile of their count.
+template <typename T, int CO, int R = kApplyRows - 1>
+inline void tail_times_matrix(int64_t n, const T* xt, const T* w, int cin, T* const* out) {
+  if constexpr (R > 0) {
+    if (n == R) return rows_times_matrix<T, CO, R>(xt, w, cin, out);
+    tail_times_matrix<T, CO, R - 1>(n, xt, w, cin, out);
+  }
+}
+
+// acc[0 .. cout) += x[0 .. cin) @ W, W row-major [cin, cout] (any width)
+template <typename T>
+inline void row_times_matrix(const T* __restrict x, const T* __restrict w, int cin, int cout, T* __restrict out) {
+  for (int a = 0; a < cin; ++a) {
+    const T s = x[a];
+    const T* wr = w + static_cast<int64_t>(a) * cout;
+#pragma omp simd
+    for (int c = 0; c < cout; ++c) out[c] += s * wr[c];
   }
 }
 
@@ -104,24 +137,32 @@ void apply_rows(int64_t rows, int cin, int cout, int K, const int64_t* start, co
                 const int64_t* in_rows, const T* x, const T* w, T* out, int nthreads) {
   run_threads(nthreads, [&](int tid) {
     const int64_t lo = rows * tid / nthreads, hi = rows * (tid + 1) / nthreads;
+    std::vector<T> xt(CO > 0 ? static_cast<size_t>(cin) * kApplyRows : 0);  // a tile's x rows, transposed
     for (int k = 0; k < K; ++k) {
       const int64_t* first = out_rows + start[k];
       const int64_t* last = out_rows + start[k + 1];
       const int64_t b = std::lower_bound(first, last, lo) - out_rows;
       const int64_t e = std::lower_bound(first, last, hi) - out_rows;
       const T* wk = w + static_cast<int64_t>(k) * cin * cout;
-      int64_t p = b;
       if constexpr (CO > 0) {
-        for (; p + 4 <= e; p += 4) {
-          const T* xs[4] = {x + in_rows[p] * cin, x + in_rows[p + 1] * cin, x + in_rows[p + 2] * cin,
-                            x + in_rows[p + 3] * cin};
-          T* os[4] = {out + out_rows[p] * cout, out + out_rows[p + 1] * cout, out + out_rows[p + 2] * cout,
-                      out + out_rows[p + 3] * cout};
-          four_rows_times_matrix<T, CO>(xs, wk, cin, os);
+        constexpr int R = kApplyRows;
+        T* os[R];
+        for (int64_t p = b; p < e; p += R) {
+          const int n = static_cast<int>(std::min<int64_t>(R, e - p));
+          for (int r = 0; r < n; ++r) {
+            const T* xr = x + in_rows[p + r] * cin;
+            for (int a = 0; a < cin; ++a) xt[a * n + r] = xr[a];
+            os[r] = out + out_rows[p + r] * cout;
+          }
+          if (n == R)
+            rows_times_matrix<T, CO, R>(xt.data(), wk, cin, os);
+          else
+            tail_times_matrix<T, CO>(n, xt.data(), wk, cin, os);
         }
+      } else {
+        for (int64_t p = b; p < e; ++p)
+          row_times_matrix<T>(x + in_rows[p] * cin, wk, cin, cout, out + out_rows[p] * cout);
       }
-      for (; p < e; ++p)
-        row_times_matrix<T, CO>(x + in_rows[p] * cin, wk, cin, cout, out + out_rows[p] * cout);
     }
   });
 }
