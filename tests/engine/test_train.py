@@ -286,7 +286,8 @@ def test_seconds_per_step_is_the_mean_of_the_windows():
     trainer = SimpleNamespace(step_times=[5.0, 0.1, 0.1, 0.1, 3.7], data_wait_times=[0.0] * 5, total_steps=5,
                               state=SimpleNamespace(step=5, skipped_steps=0, history={}, best_ssc_miou=None,
                                                     best_step=None),
-                              last_good_ckpt=None, ckpts=SimpleNamespace(best=Path("/nonexistent")))
+                              last_good_ckpt=None, ckpts=SimpleNamespace(best=Path("/nonexistent")),
+                              vfm_in_workers=False)
     assert _train_summary(trainer)["s_per_step"] == pytest.approx(1.0)
 
 

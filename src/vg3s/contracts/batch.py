@@ -10,6 +10,7 @@ from torch import Tensor
 
 from .checks import check
 from .labels import IGNORE_INDEX
+from .tokens import VFMTokens
 
 __all__ = ["MultiViewBatch"]
 
@@ -27,6 +28,9 @@ class MultiViewBatch:
         mask: ``[B, X, Y, Z]`` bool, the voxels that count in losses and metrics (Occ3D's camera mask), or ``None``
             for all of them.
         meta: one dict per sample (token, scene, file names, ...).
+        tokens: the frozen VFM's tokens of ``images``, when the data-loader workers computed them
+            (``train.vfm_in_workers``: :mod:`vg3s.engine.prefetch`); the model then skips its VFM. ``None`` from
+            datasets.
     """
 
     images: Tensor
@@ -34,6 +38,7 @@ class MultiViewBatch:
     occupancy: Tensor | None = None
     meta: list[dict[str, Any]] = field(default_factory=list)
     mask: Tensor | None = None
+    tokens: VFMTokens | None = None
 
     def __post_init__(self) -> None:
         check(self.images.dim() == 6 and self.images.shape[3] == 3,
@@ -73,12 +78,13 @@ class MultiViewBatch:
 
     def pin_memory(self) -> MultiViewBatch:
         """The batch in page-locked host memory (``DataLoader(pin_memory=True)`` calls this for custom types)."""
-        occ, mask = (None if t is None else t.pin_memory() for t in (self.occupancy, self.mask))
+        occ, mask, tokens = (None if t is None else t.pin_memory() for t in (self.occupancy, self.mask, self.tokens))
         return replace(self, images=self.images.pin_memory(), lidar2img=self.lidar2img.pin_memory(), occupancy=occ,
-                       mask=mask)
+                       mask=mask, tokens=tokens)
 
     def to(self, device: torch.device | str, non_blocking: bool = False) -> MultiViewBatch:
-        occ, mask = (None if t is None else t.to(device, non_blocking=non_blocking)
-                     for t in (self.occupancy, self.mask))
+        occ, mask, tokens = (None if t is None else t.to(device, non_blocking=non_blocking)
+                             for t in (self.occupancy, self.mask, self.tokens))
         return replace(self, images=self.images.to(device, non_blocking=non_blocking),
-                       lidar2img=self.lidar2img.to(device, non_blocking=non_blocking), occupancy=occ, mask=mask)
+                       lidar2img=self.lidar2img.to(device, non_blocking=non_blocking), occupancy=occ, mask=mask,
+                       tokens=tokens)

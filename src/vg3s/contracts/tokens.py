@@ -3,8 +3,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+import torch
 from torch import Tensor
 
 from .checks import check
@@ -63,6 +64,12 @@ class VFMTokens:
     def spec(self) -> VFMSpec:
         return VFMSpec(len(self.layers), tuple(x.shape[-1] for x in self.layers),
                        tuple(tuple(g) for g in self.grids), tuple(self.strides), tuple(self.image_size))
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> VFMTokens:
+        return replace(self, layers=[x.to(device, non_blocking=non_blocking) for x in self.layers])
+
+    def pin_memory(self) -> VFMTokens:
+        return replace(self, layers=[x.pin_memory() for x in self.layers])
 
     def grid_maps(self, j: int) -> Tensor:
         """Layer ``j`` as feature maps ``[B, S, D_j, h_j, w_j]``."""

@@ -64,6 +64,10 @@ class TrainConfig(Node):
         ckpt_every_minutes: also checkpoint when this much time passed since the last one; ``None`` = off.
         keep_last: step checkpoints kept (``checkpoints/step_N.pt``; ``last.pt`` links the newest); ``None`` = all.
         tensorboard: also write TensorBoard events when the ``tensorboard`` package is installed.
+        vfm_in_workers: the frozen VFM runs in the data-loader workers, a batch ahead of the step, which then
+            starts with its tokens (:mod:`vg3s.engine.data`); training and evaluation alike. ``null``: on for a
+            single process on the CPU with a frozen VFM and at least two torch threads; ``true`` also under DDP
+            (an error on a GPU or with a trained VFM); ``false``: the VFM runs in the step.
     """
 
     epochs: int = 20
@@ -87,6 +91,7 @@ class TrainConfig(Node):
     ckpt_every_minutes: float | None = None
     keep_last: int | None = 1
     tensorboard: bool = True
+    vfm_in_workers: bool | None = None
     presets: ClassVar[dict[str, dict[str, Any]]] = {
         # 96 training samples (24 scenes) x 5 epochs = 480 steps (about 10 minutes on an idle 2-core AVX2 CPU);
         # a short run: a higher peak than the paper's 2e-4 with the same warm-up + cosine shape; evaluation and

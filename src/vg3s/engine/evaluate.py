@@ -89,7 +89,8 @@ def evaluate_model(model: torch.nn.Module, batches: Iterable[MultiViewBatch], de
     The lifter samples its anchors from the predicted depth distribution also at test time (reference
     ``deterministic=False``), so the RNG is re-seeded with ``seed`` for every evaluation: the same weights
     give the same numbers whether evaluated during training or by ``task=eval``. The caller's RNG state
-    is restored afterwards, so evaluating never changes the training trajectory.
+    is restored afterwards, so evaluating never changes the training trajectory. Batches that carry their
+    ``tokens`` (computed by the loader's workers) skip the model's VFM.
     """
     was_training = model.training
     model.eval()
@@ -99,7 +100,7 @@ def evaluate_model(model: torch.nn.Module, batches: Iterable[MultiViewBatch], de
             torch.manual_seed(seed)
             def predict(batch: MultiViewBatch) -> Tensor:
                 with autocast_for(device, precision):
-                    return model(batch.images, batch.lidar2img).prediction()
+                    return model(batch.images, batch.lidar2img, batch.tokens).prediction()
 
             return evaluate_predictor(predict, batches, device, model.labels, model.grid)
     finally:

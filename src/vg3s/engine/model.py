@@ -16,7 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from vg3s.data.labels import LabelSpec
-from vg3s.interfaces import VFM, Adapter, GaussianSet, VoxelGrid
+from vg3s.interfaces import VFM, Adapter, GaussianSet, VFMTokens, VoxelGrid
 from vg3s.occupancy.metrics import predict_labels
 from vg3s.occupancy.splatting import splat_occupancy
 
@@ -65,9 +65,14 @@ class OccupancyModel(nn.Module):
         self.labels = labels
         self.scale_multiplier = float(scale_multiplier)
 
-    def forward(self, images: Tensor, lidar2img: Tensor) -> ModelOutput:
-        """``images [B, T, S, 3, H, W]``, ``lidar2img [B, T, S, 4, 4]`` -> :class:`ModelOutput`."""
-        tokens = self.vfm(images)
+    def forward(self, images: Tensor, lidar2img: Tensor, tokens: VFMTokens | None = None) -> ModelOutput:
+        """``images [B, T, S, 3, H, W]``, ``lidar2img [B, T, S, 4, 4]`` -> :class:`ModelOutput`.
+
+        ``tokens``: this model's frozen VFM's tokens of ``images``, computed ahead by the data-loader workers
+        (:mod:`vg3s.engine.prefetch`); ``None`` runs the VFM here.
+        """
+        if tokens is None:
+            tokens = self.vfm(images)
         pyramid = self.adapter(tokens)
         out = self.decoder(pyramid, lidar2img[:, -1], tuple(images.shape[-2:]))
         # splatting runs in float32 whatever autocast the rest used: covariance inverses, exp and the

@@ -16,7 +16,7 @@ from omegaconf import DictConfig
 
 from vg3s.engine.build import build_datasets, build_model, config_diff
 from vg3s.engine.checkpoint import load_checkpoint, load_trainable_state, resolve_checkpoint_path
-from vg3s.engine.data import eval_loader
+from vg3s.engine.data import eval_loader, vfm_in_workers
 from vg3s.engine.distributed import DistInfo, barrier
 from vg3s.engine.evaluate import evaluate_labels, evaluate_model, format_table, label_batches, most_frequent_label_map
 from vg3s.engine.model import count_parameters
@@ -73,10 +73,13 @@ def setup_pipeline(cfg: DictConfig, dist: DistInfo, device: torch.device) -> Pip
     return Pipeline(model, tuple(image_size), train_ds, val_ds, timings)
 
 
-def _val_loader(cfg: DictConfig, ds, dist: DistInfo, device: torch.device):
-
-    return eval_loader(ds, batch_size=int(cfg.eval.batch_size), dist=dist,
-                       num_workers=int(cfg.data.num_workers), pin_memory=device.type == "cuda")
+def _val_loader(cfg: DictConfig, pipe: Pipeline, dist: DistInfo, device: torch.device):
+    """The validation split's loader; its workers run the frozen VFM as in training (``train.vfm_in_workers``)."""
+    vfm = pipe.model.vfm
+    in_workers = vfm_in_workers(cfg.train.vfm_in_workers, vfm, device, dist)
+    return eval_loader(pipe.val_ds, batch_size=int(cfg.eval.batch_size), dist=dist,
+                       num_workers=int(cfg.data.num_workers), pin_memory=device.type == "cuda",
+                       vfm=vfm if in_workers else None, precision=str(cfg.train.precision))
 
 
 def _baselines(pipe: Pipeline, dist: DistInfo) -> dict[str, Any]:
@@ -100,7 +103,7 @@ def _evaluate_and_report(cfg: DictConfig, pipe: Pipeline, run_dir: Path, dist: D
     so it would give the same numbers), the baselines, the table."""
     t0 = time.perf_counter()
     if metrics is None:
-        metrics = evaluate_model(pipe.model, _val_loader(cfg, pipe.val_ds, dist, device), device,
+        metrics = evaluate_model(pipe.model, _val_loader(cfg, pipe, dist, device), device,
                                  str(cfg.train.precision), int(cfg.seed))
     record["timings"]["eval_s"] = time.perf_counter() - t0
     out: dict[str, Any] = dict(metrics)
@@ -138,7 +141,7 @@ def train_task(cfg: DictConfig, run_dir: Path, dist: DistInfo, device: torch.dev
     record["image_size"] = list(pipe.image_size)
     log.info("parameters: %(trainable)d trainable, %(frozen)d frozen", record["params"])
     writer = ScalarWriter(run_dir, tensorboard=bool(cfg.train.tensorboard)) if dist.is_main else None
-    val = _val_loader(cfg, pipe.val_ds, dist, device)
+    val = _val_loader(cfg, pipe, dist, device)
     trainer = Trainer(cfg, pipe.model, pipe.train_ds, run_dir, dist, device, writer=writer,
                       evaluate=lambda m: evaluate_model(m, val, device, str(cfg.train.precision), int(cfg.seed)))
     t0, c0 = time.perf_counter(), time.process_time()
@@ -175,6 +178,7 @@ def _train_summary(trainer) -> dict[str, Any]:
             # train.sync_every steps waits for the queue, so only the sum of a window is the time it took
             "s_per_step": statistics.fmean(times) if times else None,
             "data_wait_s": wait,
+            "vfm_in_workers": trainer.vfm_in_workers,
             # the share of the training loop spent waiting for batches (loading, or workers that fall behind)
             "data_wait_share": wait / max(wait + sum(trainer.step_times), 1e-9)} | _best_summary(trainer)
 

@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 from vg3s.engine.checkpoint import CheckpointDir, RunCheckpoints, TrainState, rng_state, set_rng_state
 from vg3s.engine.configs import TrainConfig
-from vg3s.engine.data import train_loader
+from vg3s.engine.data import train_loader, vfm_in_workers
 from vg3s.engine.distributed import DistInfo, all_reduce_sum
 from vg3s.engine.evaluate import autocast_for
 from vg3s.engine.model import OccupancyModel, adamw, trainable_parameters
@@ -92,8 +92,11 @@ class Trainer:
         if t.compile:  # in place: the state dict keeps its keys, evaluation runs compiled too
             model.adapter.compile()
             model.decoder.compile()
+        #: whether the loader's workers run the frozen VFM (``train.vfm_in_workers``)
+        self.vfm_in_workers = vfm_in_workers(t.vfm_in_workers, model.vfm, device, dist)
         self.loader = train_loader(train_ds, batch_size=t.batch_size, seed=int(cfg.seed), dist=dist,
-                                   num_workers=int(cfg.data.num_workers), pin_memory=device.type == "cuda")
+                                   num_workers=int(cfg.data.num_workers), pin_memory=device.type == "cuda",
+                                   vfm=model.vfm if self.vfm_in_workers else None, precision=t.precision)
         self.steps_per_epoch = len(self.loader)
         if self.steps_per_epoch == 0:
             raise ValueError("the training split is empty; check data settings")
@@ -186,7 +189,7 @@ class Trainer:
         # the finiteness checks of the inputs cost host synchronisations: every kernels.check_finite_every steps
         with finite_checks(due(self.state.step, self.check_every)):
             with autocast_for(self.device, self.tcfg.precision):
-                out = net(batch.images, batch.lidar2img)
+                out = net(batch.images, batch.lidar2img, batch.tokens)
             terms = self.criterion(out, batch)
         self.loss_keys = self.loss_keys or tuple(terms)
         self.optimizer.zero_grad(set_to_none=True)
