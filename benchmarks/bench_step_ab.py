@@ -6,6 +6,11 @@ runs first after the other's cache and thermal state), each timing ``--steps`` c
 untimed ones; a side's figure is its median step. A shared host drifts by ~2x within the hour, so the figure
 to quote is the median over rounds of the per-round ratio B / A: both sides of one round see the same phase.
 
+``--loop`` times the training loop instead (``Trainer.fit`` over ``--warmup + --steps`` steps with evaluation and
+checkpoints off): a step's figure is then its step time plus its wait for the loader, so work the loader's workers
+take over from the step (``train.vfm_in_workers``) counts; its CPU figure is left out (the workers' CPU is not
+the process's).
+
 ``--callgrind`` instead counts the instructions of ``--steps`` steps once per side under
 ``valgrind --tool=callgrind`` (instrumentation switched on only around the steps, one thread): a count does not
 depend on the machine's load. valgrind has no AVX-512, so that run asks every library for AVX2 code
@@ -14,6 +19,7 @@ depend on the machine's load. valgrind has no AVX-512, so that run asks every li
 Run (A = a checkout of the reference commit, e.g. ``git worktree add /tmp/ref <commit>``)::
 
     .venv/bin/python benchmarks/bench_step_ab.py --a /tmp/ref --b . --rounds 6 --steps 10 [vfm.variant=tiny ...]
+    .venv/bin/python benchmarks/bench_step_ab.py --a /tmp/ref --b . --loop --rounds 4 --steps 40
     .venv/bin/python benchmarks/bench_step_ab.py --a /tmp/ref --b . --callgrind --steps 1
 """
 
@@ -43,6 +49,13 @@ torch.manual_seed(0)
 sys.path.insert(0, "benchmarks")
 from bench_train import _trainer
 from vg3s.data import collate_batch
+if count == "loop":
+    loop = [f"train.max_steps={warmup + steps}", "train.eval_every=null", "train.ckpt_every=null"]
+    _, pipe, trainer = _trainer(["+vfm=vggt", "+adapter=hgfa", *overrides, *loop], Path(run_dir))
+    trainer.fit()
+    times = [a + b for a, b in zip(trainer.step_times, trainer.data_wait_times)][warmup:]
+    print("RESULT " + json.dumps({"times": times, "cpu": [float("nan")] * len(times)}))
+    sys.exit(0)
 _, pipe, trainer = _trainer(["+vfm=vggt", "+adapter=hgfa", *overrides], Path(run_dir))
 batches = [collate_batch([pipe.train_ds[i % len(pipe.train_ds)]]) for i in range(warmup + steps)]
 for b in batches[:warmup]:
@@ -75,11 +88,12 @@ def _env(tree: Path) -> dict[str, str]:
     return env
 
 
-def run_side(tree: Path, threads: int, warmup: int, steps: int, overrides: list[str]) -> dict[str, list[float]]:
+def run_side(tree: Path, threads: int, warmup: int, steps: int, overrides: list[str],
+             loop: bool = False) -> dict[str, list[float]]:
     """Wall and CPU (all threads) seconds per timed step of one fresh process on ``tree``."""
     with tempfile.TemporaryDirectory() as run_dir:
-        proc = subprocess.run([sys.executable, "-c", _CHILD, str(threads), str(warmup), str(steps), run_dir, "0",
-                               *overrides],
+        proc = subprocess.run([sys.executable, "-c", _CHILD, str(threads), str(warmup), str(steps), run_dir,
+                               "loop" if loop else "0", *overrides],
                               env=_env(tree), cwd=tree, capture_output=True, text=True)
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     if proc.returncode or not line:
@@ -108,6 +122,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--loop", action="store_true", help="time the training loop with its loader (Trainer.fit)")
     ap.add_argument("--callgrind", action="store_true", help="count instructions instead of timing")
     ap.add_argument("overrides", nargs="*", help="config overrides for both sides (e.g. vfm.variant=tiny)")
     args = ap.parse_args()
@@ -126,16 +141,22 @@ def main() -> None:
         med: dict[str, dict[str, float]] = {}
         for name, tree in order:
             t0 = time.perf_counter()
-            res = run_side(tree, args.threads, args.warmup, args.steps, args.overrides)
-            med[name] = {k: statistics.median(res[k]) for k in ("times", "cpu")}
-            print(f"  round {r + 1} {name}: {med[name]['times']:.3f} s / step wall, {med[name]['cpu']:.3f} s CPU "
+            res = run_side(tree, args.threads, args.warmup, args.steps, args.overrides, args.loop)
+            # the loop's mean: a wait for the loader comes as a few long steps, not as a shift of the median
+            stat = statistics.fmean if args.loop else statistics.median
+            med[name] = {k: stat(res[k]) for k in ("times", "cpu")}
+            cpu = "" if args.loop else f", {med[name]['cpu']:.3f} s CPU"
+            print(f"  round {r + 1} {name}: {med[name]['times']:.3f} s / step wall{cpu} "
                   f"({time.perf_counter() - t0:.0f} s process)", flush=True)
         ratios["wall"].append(med["B"]["times"] / med["A"]["times"])
         ratios["cpu"].append(med["B"]["cpu"] / med["A"]["cpu"])
-        print(f"round {r + 1}: B / A = {ratios['wall'][-1]:.3f} wall, {ratios['cpu'][-1]:.3f} CPU", flush=True)
+        cpu = "" if args.loop else f", {ratios['cpu'][-1]:.3f} CPU"
+        print(f"round {r + 1}: B / A = {ratios['wall'][-1]:.3f} wall{cpu}", flush=True)
     for kind, rs in ratios.items():
+        if args.loop and kind == "cpu":
+            continue
         print(f"median over {args.rounds} rounds, {kind}: B / A = {statistics.median(rs):.3f} (min {min(rs):.3f}, "
-              f"max {max(rs):.3f}); {args.threads} threads, median of {args.steps} steps")
+              f"max {max(rs):.3f}); {args.threads} threads, {'mean' if args.loop else 'median'} of {args.steps} steps")
 
 
 if __name__ == "__main__":

@@ -110,9 +110,9 @@ DENSE_LOOKUP_MAX = 1 << 24
 def build_rulebook(vox: Voxelization, kernel_size: int, dense_max: int = DENSE_LOOKUP_MAX) -> Rulebook:
     """Find, for every kernel offset, the active sites whose neighbour at that offset is also active.
 
-    Both lookups give the same rulebook; the table is one scatter and one gather, where ``searchsorted`` took
-    ~1.4 ms a call at the demo's 125 x 1,500 queries. No host synchronisation beyond ``nonzero``'s (the pair
-    count is data-dependent)."""
+    Both lookups give the same rulebook; the table costs one scatter and one gather where ``searchsorted`` does
+    a binary search per query (``benchmarks/RESULTS.md``, ``## Demo step``). No host synchronisation beyond
+    ``nonzero``'s (the pair count is data-dependent)."""
     r = kernel_size // 2
     rng = torch.arange(-r, r + 1, device=vox.keys.device)
     offsets = torch.stack(torch.meshgrid(rng, rng, rng, indexing="ij"), dim=-1).reshape(-1, 3)  # [k^3, 3]
