@@ -42,9 +42,11 @@ def _wait_for_first_checkpoint(run: Path, procs: list[subprocess.Popen], log: Pa
 
 @pytest.fixture(scope="module")
 def ddp_run(synthetic_cache, tmp_path_factory) -> Path:
-    """An uninterrupted two-process run (timestamped Hydra directories); returns its run directory."""
+    """An uninterrupted two-process run (timestamped Hydra directories), its frozen VFM run by each rank's loader
+    worker (``train.vfm_in_workers=true``; ``null`` leaves it in the step under DDP); returns its run directory."""
     cwd = tmp_path_factory.mktemp("ddp")
-    proc = subprocess.run(_torchrun("-m", "vg3s", *DDP, f"data.synthetic.cache_dir={synthetic_cache}"), cwd=cwd,
+    proc = subprocess.run(_torchrun("-m", "vg3s", *DDP, "train.vfm_in_workers=true",
+                                    f"data.synthetic.cache_dir={synthetic_cache}"), cwd=cwd,
                           env=ENV, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     # each process composed its own timestamped Hydra directory; only rank 0's remains
@@ -56,7 +58,7 @@ def ddp_run(synthetic_cache, tmp_path_factory) -> Path:
 def test_two_process_run_shares_one_directory_and_reduces_metrics(ddp_run, tmp_path, tiny_cfg):
     run = ddp_run
     m = json.loads((run / "metrics.json").read_text())
-    assert m["status"] == "ok" and m["world_size"] == 2 and m["steps"] == DDP_STEPS
+    assert m["status"] == "ok" and m["world_size"] == 2 and m["steps"] == DDP_STEPS and m["vfm_in_workers"]
     assert (run / "checkpoints" / "last.pt").is_file() and (run / "curves.csv").is_file()
     # the label prior (train shards summed over ranks) and the val confusion sums (one sample per rank)
     # were reduced: a single process evaluating the same checkpoint gets exactly the same baselines
