@@ -14,7 +14,6 @@ import torch
 from vg3s.engine.app import run_task
 from vg3s.engine.data import WORKER_IGNORES, TokenCollate, eval_loader, train_loader, vfm_in_workers
 from vg3s.engine.distributed import DistInfo
-from vg3s.engine.signals import STOP_SIGNALS
 from vg3s.engine.tasks import setup_pipeline
 from vg3s.errors import ConfigError
 
@@ -108,7 +107,7 @@ class _Probe(torch.utils.data.Dataset):
 
     def __getitem__(self, i: int) -> dict:
         return {"images": torch.zeros(1, 1, 3, 4, 4), "lidar2img": torch.eye(4).expand(1, 1, 4, 4),
-                "occupancy": None, "meta": {s.name: signal.getsignal(s) for s in STOP_SIGNALS}}
+                "occupancy": None, "meta": {s.name: signal.getsignal(s) for s in WORKER_IGNORES}}
 
 
 def test_loader_workers_leave_the_stop_signals_to_the_main_process():
@@ -117,12 +116,12 @@ def test_loader_workers_leave_the_stop_signals_to_the_main_process():
     for batch in loader:
         got = batch.meta[0]
         assert {got[s.name] for s in WORKER_IGNORES} == {signal.SIG_IGN}
-        assert got["SIGTERM"] == signal.SIG_DFL  # multiprocessing ends leftover workers with it
 
 
 def test_a_process_exits_with_its_vfm_loader_still_open(tmp_path):
     """A run that fails mid-epoch keeps its loader iterator alive in the traceback until the interpreter exits:
-    the workers must still end (multiprocessing terminates them with SIGTERM)."""
+    the workers must still end (multiprocessing terminates them with SIGTERM, which they must not ignore; PyTorch
+    sets their SIGTERM handler in C, so ``signal.getsignal`` in a worker does not show it)."""
     script = tmp_path / "open_loader.py"
     script.write_text(textwrap.dedent("""
         import torch
