@@ -3,17 +3,20 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
 import textwrap
+import time
 
 import pytest
 import torch
 
 from vg3s.engine.app import run_task
-from vg3s.engine.data import WORKER_IGNORES, TokenCollate, eval_loader, train_loader, vfm_in_workers
+from vg3s.engine.data import TokenCollate, eval_loader, train_loader, vfm_in_workers
 from vg3s.engine.distributed import DistInfo
+from vg3s.engine.signals import STOP_SIGNALS
 from vg3s.engine.tasks import setup_pipeline
 from vg3s.errors import ConfigError
 
@@ -100,28 +103,39 @@ def test_training_and_evaluation_with_the_vfm_in_the_workers_match_the_vfm_in_th
 
 
 class _Probe(torch.utils.data.Dataset):
-    """Samples that record, in their meta, what the loading process does on each stop signal."""
+    """Samples that record, in their meta, the loading process's pid and handlers of the stop signals but SIGTERM."""
+
+    def __init__(self, n: int = 2) -> None:
+        self.n = n
 
     def __len__(self) -> int:
-        return 2
+        return self.n
 
     def __getitem__(self, i: int) -> dict:
+        handlers = {s.name: signal.getsignal(s) for s in STOP_SIGNALS if s != signal.SIGTERM}
         return {"images": torch.zeros(1, 1, 3, 4, 4), "lidar2img": torch.eye(4).expand(1, 1, 4, 4),
-                "occupancy": None, "meta": {s.name: signal.getsignal(s) for s in WORKER_IGNORES}}
+                "occupancy": None, "meta": {"pid": os.getpid(), **handlers}}
 
 
-def test_loader_workers_leave_the_stop_signals_to_the_main_process():
-    loader = train_loader(_Probe(), batch_size=1, seed=0, dist=DistInfo(), num_workers=1)
+def test_loader_workers_outlive_the_stop_signals_the_main_process_checkpoints_on():
+    """SLURM signals every process of a job step and a Ctrl-C the whole process group: a worker must keep serving
+    batches, since the main process may need a few more before its checkpoint (a DDP group stops at its next
+    read-back)."""
+    loader = train_loader(_Probe(8), batch_size=1, seed=0, dist=DistInfo(), num_workers=1)
     loader.sampler.set_epoch(0)
-    for batch in loader:
-        got = batch.meta[0]
-        assert {got[s.name] for s in WORKER_IGNORES} == {signal.SIG_IGN}
+    batches = iter(loader)
+    first = next(batches).meta[0]
+    assert {first[s.name] for s in STOP_SIGNALS if s != signal.SIGTERM} == {signal.SIG_IGN}
+    for s in STOP_SIGNALS:
+        os.kill(first["pid"], s)
+    time.sleep(0.5)
+    assert len([b.meta[0]["pid"] for b in batches]) == 7  # the rest of the epoch, from the same worker
 
 
 def test_a_process_exits_with_its_vfm_loader_still_open(tmp_path):
     """A run that fails mid-epoch keeps its loader iterator alive in the traceback until the interpreter exits:
-    the workers must still end (multiprocessing terminates them with SIGTERM, which they must not ignore; PyTorch
-    sets their SIGTERM handler in C, so ``signal.getsignal`` in a worker does not show it)."""
+    the workers must still end then (multiprocessing terminates them with SIGTERM, which they heed once the main
+    process exits)."""
     script = tmp_path / "open_loader.py"
     script.write_text(textwrap.dedent("""
         import torch

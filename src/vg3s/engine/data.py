@@ -14,17 +14,24 @@ second thread at the demo's sizes (``benchmarks/RESULTS.md``, ``## Demo step``).
 process's: the same module (inherited by the forked workers) under the same autocast; PyTorch gives each worker
 one thread. :func:`vfm_in_workers` decides where it is used.
 
-Workers ignore SIGINT, SIGUSR1 and SIGUSR2: the main process checkpoints on them (:mod:`vg3s.engine.signals`),
-while a worker ended by a Ctrl-C to the terminal's process group, or by a scheduler's warning signal to every
-process of the job, would fail the batch it was loading instead. SIGTERM keeps its default: it is how
-``multiprocessing`` ends the workers of a loader still open when the process exits.
+**Signals.** Workers ignore the stop signals (SIGINT, SIGTERM, SIGUSR1 / 2) while the main process runs: it
+checkpoints on them (:mod:`vg3s.engine.signals`), and it may need more batches to get there (a DDP group stops at
+its next read-back point). A Ctrl-C reaches the terminal's whole process group, and SLURM signals every process of
+a job step; a worker that died of it would make PyTorch raise in the main process instead. Once the main process
+exits, SIGTERM ends a worker again: that is how ``multiprocessing`` stops the workers of a loader still open then
+(a run that failed mid-epoch), so the exit flag below is set first.
 """
 
 from __future__ import annotations
 
+import atexit
+import multiprocessing
+import multiprocessing.util  # registers its exit handler, which terminates the workers, before ours below
+import os
 import signal
 from collections.abc import Iterator, Sequence
 from dataclasses import replace
+from functools import partial
 from typing import Any
 
 import torch
@@ -38,8 +45,7 @@ from vg3s.engine.signals import STOP_SIGNALS
 from vg3s.errors import ConfigError
 from vg3s.interfaces import MultiViewBatch
 
-__all__ = ["SkipSampler", "ShardSampler", "TokenCollate", "WORKER_IGNORES", "vfm_in_workers", "train_loader",
-           "eval_loader"]
+__all__ = ["SkipSampler", "ShardSampler", "TokenCollate", "vfm_in_workers", "train_loader", "eval_loader"]
 
 
 class SkipSampler(Sampler[int]):
@@ -115,13 +121,22 @@ def vfm_in_workers(setting: bool | None, vfm: nn.Module, device: torch.device, d
     return bool(setting)
 
 
-#: the stop signals a loader worker ignores (SIGTERM: see the module docstring)
-WORKER_IGNORES = tuple(s for s in STOP_SIGNALS if s != signal.SIGTERM)
+#: set when this (main) process exits; shared with its loader workers, whose SIGTERM handler reads it. Set by an
+#: exit handler registered after ``multiprocessing``'s (they run last first), so before it terminates the workers.
+_EXITING = multiprocessing.Value("b", 0, lock=False)
+atexit.register(lambda: setattr(_EXITING, "value", 1))
 
 
-def _ignore_stop_signals(worker_id: int) -> None:
-    for s in WORKER_IGNORES:
+def _on_sigterm(exiting, signum, frame) -> None:
+    if exiting.value:
+        os._exit(0)  # the main process is exiting and stops its workers
+
+
+def _worker_signals(exiting, worker_id: int) -> None:
+    """A loader worker's stop signals (module docstring): ignored, SIGTERM once the main process exits."""
+    for s in STOP_SIGNALS:
         signal.signal(s, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, partial(_on_sigterm, exiting))
 
 
 def _loader(ds: Dataset, sampler: Sampler[int], *, batch_size: int, seed: int, num_workers: int, pin_memory: bool,
@@ -130,7 +145,7 @@ def _loader(ds: Dataset, sampler: Sampler[int], *, batch_size: int, seed: int, n
     workers = num_workers if vfm is None else max(1, num_workers)
     return DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=workers, collate_fn=collate,
                       generator=torch.Generator().manual_seed(seed), pin_memory=pin_memory,
-                      worker_init_fn=_ignore_stop_signals if workers else None)
+                      worker_init_fn=partial(_worker_signals, _EXITING) if workers else None)
 
 
 def train_loader(ds: Dataset, *, batch_size: int, seed: int, dist: DistInfo, num_workers: int,
