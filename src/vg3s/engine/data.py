@@ -31,7 +31,7 @@ import os
 import signal
 from collections.abc import Iterator, Sequence
 from dataclasses import replace
-from functools import partial
+from functools import cache, partial
 from typing import Any
 
 import torch
@@ -121,10 +121,14 @@ def vfm_in_workers(setting: bool | None, vfm: nn.Module, device: torch.device, d
     return bool(setting)
 
 
-#: set when this (main) process exits; shared with its loader workers, whose SIGTERM handler reads it. Set by an
-#: exit handler registered after ``multiprocessing``'s (they run last first), so before it terminates the workers.
-_EXITING = multiprocessing.Value("b", 0, lock=False)
-atexit.register(lambda: setattr(_EXITING, "value", 1))
+@cache
+def _exit_flag():
+    """A flag shared with the loader workers (their SIGTERM handler reads it), set when this process exits. Its
+    exit handler is registered after ``multiprocessing``'s (they run last first): it is set before the workers are
+    terminated."""
+    flag = multiprocessing.Value("b", 0, lock=False)
+    atexit.register(lambda: setattr(flag, "value", 1))
+    return flag
 
 
 def _on_sigterm(exiting, signum, frame) -> None:
@@ -145,7 +149,7 @@ def _loader(ds: Dataset, sampler: Sampler[int], *, batch_size: int, seed: int, n
     workers = num_workers if vfm is None else max(1, num_workers)
     return DataLoader(ds, batch_size=batch_size, sampler=sampler, num_workers=workers, collate_fn=collate,
                       generator=torch.Generator().manual_seed(seed), pin_memory=pin_memory,
-                      worker_init_fn=partial(_worker_signals, _EXITING) if workers else None)
+                      worker_init_fn=partial(_worker_signals, _exit_flag()) if workers else None)
 
 
 def train_loader(ds: Dataset, *, batch_size: int, seed: int, dist: DistInfo, num_workers: int,
