@@ -114,24 +114,27 @@ def build_rulebook(vox: Voxelization, kernel_size: int, dense_max: int = DENSE_L
     a binary search per query (``benchmarks/RESULTS.md``, ``## Demo step``). No host synchronisation beyond
     ``nonzero``'s (the pair count is data-dependent)."""
     r = kernel_size // 2
-    rng = torch.arange(-r, r + 1, device=vox.keys.device)
-    offsets = torch.stack(torch.meshgrid(rng, rng, rng, indexing="ij"), dim=-1).reshape(-1, 3)  # [k^3, 3]
-    dims = torch.tensor(vox.shape, device=vox.keys.device)
-    nbr = vox.coords[None, :, 1:] + offsets[:, None]  # [k^3, N, 3]
-    inside = ((nbr >= 0) & (nbr < dims)).all(-1)
+    dev = vox.keys.device
     x_, y_, z_ = vox.shape
-    nkeys = ((vox.coords[None, :, 0] * x_ + nbr[..., 0]) * y_ + nbr[..., 1]) * z_ + nbr[..., 2]
+    delta = torch.arange(-r, r + 1, device=dev)
+    # per axis, whether coordinate + delta stays on the grid: [k, N]; a neighbour is inside when all three are
+    ok = [((c[None] + delta[:, None]) >= 0) & ((c[None] + delta[:, None]) < n)
+          for c, n in zip(vox.coords[:, 1:].unbind(1), vox.shape)]
+    inside = (ok[0][:, None, None] & ok[1][None, :, None] & ok[2][None, None, :]).reshape(-1, vox.num_sites)
+    # an inside neighbour's key is the site's key plus the offset's, row-major over the kernel indices (i, j, l)
+    step = ((delta[:, None, None] * y_ + delta[None, :, None]) * z_ + delta[None, None, :]).reshape(-1)  # [k^3]
+    nkeys = vox.keys[None] + step[:, None]  # [k^3, N]
     cells = vox.batch_size * x_ * y_ * z_
     if cells <= dense_max:
-        table = torch.full((cells,), -1, dtype=torch.long, device=vox.keys.device)
-        table[vox.keys] = torch.arange(vox.num_sites, device=vox.keys.device)
+        table = torch.full((cells,), -1, dtype=torch.long, device=dev)
+        table[vox.keys] = torch.arange(vox.num_sites, device=dev)
         pos = table[torch.where(inside, nkeys, 0)]
         found = inside & (pos >= 0)  # [k^3, N]
     else:
         pos = torch.searchsorted(vox.keys, nkeys.clamp(min=0)).clamp(max=max(vox.num_sites - 1, 0))
         found = inside & (vox.keys[pos] == nkeys)
     off_idx, out_rows = found.nonzero(as_tuple=True)  # sorted by offset
-    start = torch.searchsorted(off_idx, torch.arange(offsets.shape[0] + 1, device=off_idx.device))
+    start = torch.searchsorted(off_idx, torch.arange(step.shape[0] + 1, device=off_idx.device))
     return Rulebook(out_rows, pos[off_idx, out_rows], start)
 
 

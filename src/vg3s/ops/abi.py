@@ -13,6 +13,7 @@ from __future__ import annotations
 import ctypes
 import re
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import torch
@@ -67,7 +68,7 @@ class CFunction:
     dtypes: tuple[torch.dtype, ...] = ()
     restype: str = "void"
 
-    @property
+    @cached_property  # parsed once: a kernel call reads it twice (~130 calls per demo step)
     def parameters(self) -> tuple[Param, ...]:
         out = []
         for part in self.params.split(","):
