@@ -49,7 +49,7 @@ class Voxelization:
     coords: Tensor
     inverse: Tensor
     shape: tuple[int, int, int]
-    batch_size: int = 1
+    batch_size: int
 
     @property
     def num_sites(self) -> int:
