@@ -13,8 +13,11 @@ the process's).
 
 ``--callgrind`` instead counts the instructions of ``--steps`` steps once per side under
 ``valgrind --tool=callgrind`` (instrumentation switched on only around the steps, one thread): a count does not
-depend on the machine's load. valgrind has no AVX-512, so that run asks every library for AVX2 code
-(``ATEN_CPU_CAPABILITY``, ``ONEDNN_MAX_CPU_ISA``, ``VG3S_CPU_MARCH=x86-64-v3`` for vg3s's kernels).
+depend on the machine's load. That run asks every library for SSE4.2 code without FMA (``ATEN_CPU_CAPABILITY``,
+``ONEDNN_MAX_CPU_ISA``, ``MKL_ENABLE_INSTRUCTIONS``, ``VG3S_CPU_MARCH=x86-64-v2`` for vg3s's kernels) and turns
+oneDNN off: valgrind emulates each FMA lane by a helper call, which made the deep VGGT's forward alone take 5
+minutes with AVX2 code against 13 s with SSE4.2 (Zen 3 host). So the count is of the SSE4.2 build, the same for
+both sides, not of the code a timed run executes.
 
 Run (A = a checkout of the reference commit, e.g. ``git worktree add /tmp/ref <commit>``)::
 
@@ -46,6 +49,8 @@ threads, warmup, steps, run_dir, count = int(sys.argv[1]), int(sys.argv[2]), int
 overrides = sys.argv[6:]
 torch.set_num_threads(threads)
 torch.manual_seed(0)
+if count == "1":
+    torch.backends.mkldnn.enabled = False  # see the module docstring
 sys.path.insert(0, "benchmarks")
 from bench_train import _trainer
 from vg3s.data import collate_batch
@@ -78,8 +83,8 @@ if count == "1":
 print("RESULT " + json.dumps({"times": times, "cpu": cpu}))
 """
 
-_VALGRIND_ENV = {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2", "MKL_ENABLE_INSTRUCTIONS": "AVX2",
-                 "VG3S_CPU_MARCH": "x86-64-v3", "OMP_NUM_THREADS": "1"}
+_VALGRIND_ENV = {"ATEN_CPU_CAPABILITY": "default", "ONEDNN_MAX_CPU_ISA": "SSE41", "MKL_ENABLE_INSTRUCTIONS": "SSE4_2",
+                 "VG3S_CPU_MARCH": "x86-64-v2", "OMP_NUM_THREADS": "1"}
 
 
 def _env(tree: Path) -> dict[str, str]:
