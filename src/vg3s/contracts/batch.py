@@ -29,7 +29,7 @@ class MultiViewBatch:
             for all of them.
         meta: one dict per sample (token, scene, file names, ...).
         tokens: the frozen VFM's tokens of ``images``, when the data-loader workers computed them
-            (``train.vfm_in_workers``: :mod:`vg3s.engine.prefetch`); the model then skips its VFM. ``None`` from
+            (``train.vfm_in_workers``: :mod:`vg3s.engine.data`); the model then skips its VFM. ``None`` from
             datasets.
     """
 

@@ -69,7 +69,7 @@ class OccupancyModel(nn.Module):
         """``images [B, T, S, 3, H, W]``, ``lidar2img [B, T, S, 4, 4]`` -> :class:`ModelOutput`.
 
         ``tokens``: this model's frozen VFM's tokens of ``images``, computed ahead by the data-loader workers
-        (:mod:`vg3s.engine.prefetch`); ``None`` runs the VFM here.
+        (``train.vfm_in_workers``, :mod:`vg3s.engine.data`); ``None`` runs the VFM here.
         """
         if tokens is None:
             tokens = self.vfm(images)

@@ -7,8 +7,9 @@ weight decay 0.01, gradient clipping at max-norm 35 (GaussianFormer-2 ``_base_/m
 Resumability: a checkpoint is written at batch boundaries with the step, the epoch, the batches done
 in that epoch and every RNG state; evaluation runs inside ``fork_rng`` so it never shifts the training
 RNG. Restarting from it therefore continues the exact sequence of batches, dropout masks and lifter
-samples an uninterrupted run would have used (``num_workers=0``; with workers the augmentation seeds of
-the interrupted epoch differ). Which checkpoint a run continues from (``resume=auto``, a run directory
+samples an uninterrupted run would have used, with or without loader workers: the augmentation of a sample
+is drawn from ``(seed, epoch, index)``, so only the workers' own seeds of the interrupted epoch differ (a
+dataset that drew from those would not repeat). Which checkpoint a run continues from (``resume=auto``, a run directory
 and its lineage, or a file) is decided by :mod:`vg3s.engine.resume` on rank 0 and broadcast, so every
 rank of a restarted ``torchrun`` group loads the same one.
 
